@@ -1,0 +1,150 @@
+"""Rectified stereo camera: projection ``z = M pi(cam_T_imu T^-1 m)``, its Jacobians, triangulation.
+
+``z = [uL, vL, uR, vR]``; ``M = [[fsu,0,cu,0],[0,fsv,cv,0],[fsu,0,cu,-fsu b],[0,fsv,cv,0]]`` applied
+to the homogeneous projection ``pi(q) = q / q_z`` (course write-up, "Visual-Inertial SLAM").
+The pose ``T = world_T_imu`` is perturbed on the right, ``T = mu exp(dxi^)``, ``dxi = [dp; dtheta]``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from core import se3
+
+
+@dataclass(frozen=True)
+class StereoCamera:
+    """Intrinsics of the rectified left camera, baseline [m] and the IMU -> left optical extrinsic."""
+
+    fsu: float
+    fsv: float
+    cu: float
+    cv: float
+    baseline: float
+    cam_T_imu: np.ndarray  # 4x4, maps IMU-frame points into the left optical frame
+
+    @property
+    def imu_T_cam(self) -> np.ndarray:
+        return se3.inverse(self.cam_T_imu)
+
+    @property
+    def M(self) -> np.ndarray:
+        f, g, cu, cv, b = self.fsu, self.fsv, self.cu, self.cv, self.baseline
+        return np.array([[f, 0, cu, 0], [0, g, cv, 0], [f, 0, cu, -f * b], [0, g, cv, 0]], dtype=float)
+
+    # --- projection -------------------------------------------------------------------------
+
+    def project_camera(self, q: np.ndarray) -> np.ndarray:
+        """Pixels ``M pi([q; 1])`` of points (..., 3) in the left optical frame -> (..., 4)."""
+        q = np.asarray(q, dtype=float)
+        z = q[..., 2]
+        x, y = q[..., 0] / z, q[..., 1] / z
+        uL = self.fsu * x + self.cu
+        v = self.fsv * y + self.cv
+        return np.stack([uL, v, uL - self.fsu * self.baseline / z, v], axis=-1)
+
+    def world_to_camera(self, world_T_imu: np.ndarray, m_world: np.ndarray) -> np.ndarray:
+        """``q = cam_T_imu T^-1 m``: points (..., 3) in the left optical frame."""
+        cam_T_world = self.cam_T_imu @ se3.inverse(world_T_imu)
+        return se3.transform_points(cam_T_world, m_world)
+
+    def project(self, world_T_imu: np.ndarray, m_world: np.ndarray) -> np.ndarray:
+        """``z = M pi(cam_T_imu T^-1 m)`` for landmarks (..., 3) seen from one pose -> (..., 4)."""
+        return self.project_camera(self.world_to_camera(world_T_imu, m_world))
+
+    def projection_jacobian(self, q: np.ndarray) -> np.ndarray:
+        """``dz/dq = M dpi/dq`` restricted to the 3 point coordinates: (..., 3) -> (..., 4, 3)."""
+        q = np.asarray(q, dtype=float)
+        x, y, z = q[..., 0], q[..., 1], q[..., 2]
+        iz, iz2 = 1.0 / z, 1.0 / (z * z)
+        J = np.zeros(q.shape[:-1] + (4, 3))
+        J[..., 0, 0] = self.fsu * iz
+        J[..., 0, 2] = -self.fsu * x * iz2
+        J[..., 1, 1] = self.fsv * iz
+        J[..., 1, 2] = -self.fsv * y * iz2
+        J[..., 2, 0] = self.fsu * iz
+        J[..., 2, 2] = -self.fsu * (x - self.baseline) * iz2
+        J[..., 3, :] = J[..., 1, :]
+        return J
+
+    def jacobians(self, world_T_imu: np.ndarray, m_world: np.ndarray):
+        """Predicted pixels and Jacobians for landmarks (N, 3) seen from one pose.
+
+        Returns ``z`` (N, 4), ``H_pose = dz/ddxi`` (N, 4, 6) for ``T = mu exp(dxi^)`` and
+        ``H_landmark = dz/dm`` (N, 4, 3). With ``s = T^-1 m`` (IMU frame):
+        ``dq/ddxi = -[R_ci, 0] s_odot = -R_ci [I, -s^]`` and ``dq/dm = R_ci R^T``.
+        """
+        m_world = np.atleast_2d(m_world)
+        imu_T_world = se3.inverse(world_T_imu)
+        s = se3.transform_points(imu_T_world, m_world)
+        q = se3.transform_points(self.cam_T_imu, s)
+        dz_dq = self.projection_jacobian(q)
+        R_ci = self.cam_T_imu[:3, :3]
+        dq_dxi = -np.einsum("ij,njk->nik", R_ci, se3.odot(s)[:, :3, :])
+        H_pose = dz_dq @ dq_dxi
+        H_landmark = dz_dq @ (R_ci @ imu_T_world[:3, :3])
+        return self.project_camera(q), H_pose, H_landmark
+
+    # --- triangulation ----------------------------------------------------------------------
+
+    def disparity(self, z: np.ndarray) -> np.ndarray:
+        return np.asarray(z)[..., 0] - np.asarray(z)[..., 2]
+
+    def triangulate_camera(self, z: np.ndarray) -> np.ndarray:
+        """Point (..., 3) in the left optical frame from ``[uL, vL, uR, vR]``; ``v`` is the mean of vL, vR.
+
+        ``depth = fsu b / (uL - uR)``, ``x = (uL - cu) depth / fsu``, ``y = (v - cv) depth / fsv``.
+        Callers gate on positive disparity first (see :meth:`valid`).
+        """
+        z = np.asarray(z, dtype=float)
+        depth = self.fsu * self.baseline / self.disparity(z)
+        v = 0.5 * (z[..., 1] + z[..., 3])
+        return np.stack([(z[..., 0] - self.cu) * depth / self.fsu, (v - self.cv) * depth / self.fsv, depth], -1)
+
+    def triangulation_jacobian(self, z: np.ndarray) -> np.ndarray:
+        """``d q / d z`` (..., 3, 4) of :meth:`triangulate_camera`."""
+        z = np.asarray(z, dtype=float)
+        d = self.disparity(z)
+        fb = self.fsu * self.baseline
+        depth = fb / d
+        dd_duL, dd_duR = -fb / d**2, fb / d**2  # d depth / d uL, d uR
+        x_over = (z[..., 0] - self.cu) / self.fsu
+        y_over = (0.5 * (z[..., 1] + z[..., 3]) - self.cv) / self.fsv
+        J = np.zeros(z.shape[:-1] + (3, 4))
+        J[..., 0, 0] = x_over * dd_duL + depth / self.fsu
+        J[..., 0, 2] = x_over * dd_duR
+        J[..., 1, 0] = y_over * dd_duL
+        J[..., 1, 2] = y_over * dd_duR
+        J[..., 1, 1] = J[..., 1, 3] = 0.5 * depth / self.fsv
+        J[..., 2, 0] = dd_duL
+        J[..., 2, 2] = dd_duR
+        return J
+
+    def triangulate(self, world_T_imu: np.ndarray, z: np.ndarray, pixel_var: float, pose_cov: np.ndarray | None = None):
+        """World points (N, 3) from pixels (N, 4) seen at ``world_T_imu``, and their covariances.
+
+        ``m = T imu_T_cam q(z)``; ``Sigma_m = G Sigma_z G^T (+ Hx Sigma_T Hx^T)`` with
+        ``G = R_wc dq/dz`` and, when ``pose_cov`` (6x6, right perturbation) is given,
+        ``Hx = dm/ddxi = R [I, -s^]`` for ``s = imu_T_cam q``. Returns ``m`` (N, 3), ``Sigma_m``
+        (N, 3, 3) and ``Hx`` (N, 3, 6) (the cross-covariance with the pose is ``Hx Sigma_T``).
+        """
+        z = np.atleast_2d(z)
+        q = self.triangulate_camera(z)
+        s = se3.transform_points(self.imu_T_cam, q)
+        m = se3.transform_points(world_T_imu, s)
+        R_wc = world_T_imu[:3, :3] @ self.imu_T_cam[:3, :3]
+        G = np.einsum("ij,njk->nik", R_wc, self.triangulation_jacobian(z))
+        cov = pixel_var * G @ np.swapaxes(G, -1, -2)
+        Hx = np.einsum("ij,njk->nik", world_T_imu[:3, :3], se3.odot(s)[:, :3, :])
+        if pose_cov is not None:
+            cov = cov + Hx @ pose_cov @ np.swapaxes(Hx, -1, -2)
+        return m, cov, Hx
+
+    def valid(self, z: np.ndarray, min_disparity: float, max_depth: float) -> np.ndarray:
+        """Observation gate: disparity above ``min_disparity`` px and depth at most ``max_depth`` m."""
+        d = self.disparity(z)
+        with np.errstate(divide="ignore"):
+            depth = np.where(d > 0, self.fsu * self.baseline / np.where(d > 0, d, 1.0), np.inf)
+        return (d > min_disparity) & (depth <= max_depth)

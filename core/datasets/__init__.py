@@ -1,0 +1,69 @@
+"""Dataset loading: one module per file layout behind `LAYOUTS`, built-in datasets behind `BUILTINS`.
+
+`load` takes a path or a built-in name and returns a `Dataset`; every user-facing problem is a
+`DatasetError` with a one-line message.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+from core.datasets import course2019, course2021, course2025, kitti_vo, synthetic
+from core.datasets.base import Dataset, DatasetError, Observations, dead_reckoning
+from core.datasets.sources import DictSource, NpzSource
+
+# File layouts, by the release they come from. Each module has RELEASE, SIGNATURE (its required keys) and load(source).
+LAYOUTS = {
+    "2019/2020": course2019,
+    "2021-24": course2021,
+    "2025": course2025,
+}
+
+BUILTINS: dict[str, tuple[str, Callable[[], Dataset]]] = {
+    "synthetic": ("seeded KITTI-like urban drive with ground truth (400 frames, 10 Hz)",
+                  lambda: synthetic.generate(synthetic.preset("default"), name="synthetic")),
+    "synthetic-small": ("the same generator, 120 frames (for tests)",
+                        lambda: synthetic.generate(synthetic.preset("small"), name="synthetic-small")),
+    "kitti00-vo": ("real KITTI 00 stereo tracks from the gtsam wheel, 135 frames, VO reference poses",
+                   kitti_vo.load),
+}
+
+__all__ = ["Dataset", "DatasetError", "Observations", "LAYOUTS", "BUILTINS", "load", "dead_reckoning"]
+
+
+def detect_layout(keys: frozenset[str], name: str):
+    """The layout whose required keys the file has; otherwise an error naming the closest layout's missing keys."""
+    matches = [module for module in LAYOUTS.values() if module.SIGNATURE <= keys]
+    if len(matches) == 1:
+        return matches[0]
+    if len(matches) > 1:
+        raise DatasetError(f"{name}: keys fit several layouts ({', '.join(m.RELEASE for m in matches)})")
+    closest = min(LAYOUTS.values(), key=lambda m: len(m.SIGNATURE - keys))
+    missing = ", ".join(sorted(closest.SIGNATURE - keys))
+    raise DatasetError(f"{name}: not a known layout; closest is {closest.RELEASE}, which lacks key(s) {missing}")
+
+
+def load(spec: str | Path, feature_stride: int = 1, max_frames: int | None = None,
+         frame_range: tuple[int, int] | None = None) -> Dataset:
+    """Load a built-in dataset by name or a file of any supported layout, then select frames/features."""
+    spec_str = str(spec)
+    if spec_str in BUILTINS:
+        dataset = BUILTINS[spec_str][1]()
+    else:
+        path = Path(spec)
+        if not path.is_file():
+            raise DatasetError(f"no such file or built-in dataset: {spec_str} (built-ins: {', '.join(BUILTINS)})")
+        if path.suffix == ".npz":
+            source = NpzSource(path)
+        elif path.suffix == ".npy":
+            source = DictSource.from_npy(path)
+        else:
+            raise DatasetError(f"{path.name}: unsupported file type '{path.suffix}' (expected .npz or .npy)")
+        try:
+            dataset = detect_layout(source.keys, path.name).load(source)
+        finally:
+            source.close()
+    if feature_stride != 1 or max_frames is not None or frame_range is not None:
+        dataset = dataset.select(feature_stride, max_frames, frame_range)
+    return dataset

@@ -1,0 +1,203 @@
+"""The one `Dataset` type every loader returns, and the checks every loader shares."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from core import se3
+from core.camera import StereoCamera
+
+
+class DatasetError(ValueError):
+    """A user-facing problem with an input file: the message is one line naming the problem."""
+
+
+@dataclass(frozen=True)
+class Observations:
+    """Sparse stereo observations, grouped by frame (CSR-like).
+
+    Frame ``k`` owns rows ``frame_ptr[k]:frame_ptr[k+1]`` of ``landmark_ids`` (N,) and
+    ``pixels`` (N, 4) ``[uL, vL, uR, vR]``. Missing observations (all four -1) are never stored.
+    """
+
+    frame_ptr: np.ndarray
+    landmark_ids: np.ndarray
+    pixels: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return int(self.landmark_ids.size)
+
+    def frame(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        a, b = self.frame_ptr[k], self.frame_ptr[k + 1]
+        return self.landmark_ids[a:b], self.pixels[a:b]
+
+    @staticmethod
+    def from_triplets(num_frames: int, frames: np.ndarray, landmark_ids: np.ndarray, pixels: np.ndarray) -> "Observations":
+        """Group unordered (frame, landmark, pixels) rows; sorted by frame, then landmark id."""
+        frames = np.asarray(frames, dtype=np.int64)
+        landmark_ids = np.asarray(landmark_ids, dtype=np.int64)
+        order = np.lexsort((landmark_ids, frames))
+        ptr = np.zeros(num_frames + 1, dtype=np.int64)
+        np.cumsum(np.bincount(frames, minlength=num_frames), out=ptr[1:])
+        return Observations(ptr, landmark_ids[order], np.asarray(pixels, dtype=float)[order])
+
+    def frames_of_rows(self) -> np.ndarray:
+        return np.repeat(np.arange(self.frame_ptr.size - 1), np.diff(self.frame_ptr))
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """One drive: timestamps, body velocities, the stereo camera and sparse observations.
+
+    ``velocities[k] = [v; w]`` (body frame, m/s and rad/s) drives the step from frame ``k`` to
+    ``k+1``. ``gt_world_T_imu`` (T, 4, 4) and ``gt_landmarks`` (M, 3, NaN where unknown) are
+    optional; ``gt_kind`` says whether they are ``"ground truth"`` or a ``"reference"`` solution.
+    Landmark ids are the file's feature indices, kept through any selection.
+    """
+
+    name: str
+    release: str
+    timestamps: np.ndarray
+    velocities: np.ndarray
+    camera: StereoCamera
+    observations: Observations
+    num_landmarks: int
+    gt_world_T_imu: np.ndarray | None = None
+    gt_landmarks: np.ndarray | None = None
+    gt_kind: str | None = None
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.timestamps.size)
+
+    @property
+    def duration(self) -> float:
+        return float(self.timestamps[-1] - self.timestamps[0])
+
+    @property
+    def initial_world_T_imu(self) -> np.ndarray:
+        """The first pose: the ground truth's where it exists, else the identity (world = first IMU pose)."""
+        return np.eye(4) if self.gt_world_T_imu is None else self.gt_world_T_imu[0].copy()
+
+    def statistics(self) -> dict:
+        per_frame = np.diff(self.observations.frame_ptr)
+        px = self.observations.pixels
+        disparity = px[:, 0] - px[:, 2]
+        return {
+            "name": self.name,
+            "release": self.release,
+            "frames": self.num_frames,
+            "landmarks": int(np.unique(self.observations.landmark_ids).size),
+            "observations": self.observations.count,
+            "duration_s": round(self.duration, 3),
+            "median_dt_s": float(np.median(np.diff(self.timestamps))) if self.num_frames > 1 else 0.0,
+            "observations_per_frame_median": float(np.median(per_frame)) if per_frame.size else 0.0,
+            "nonpositive_disparity": int(np.count_nonzero(disparity <= 0)),
+            "ground_truth": self.gt_kind,
+        }
+
+    def select(self, feature_stride: int = 1, max_frames: int | None = None, frame_range: tuple[int, int] | None = None) -> "Dataset":
+        """Keep every ``feature_stride``-th landmark id and a contiguous frame range."""
+        if feature_stride < 1:
+            raise DatasetError(f"feature stride must be >= 1, got {feature_stride}")
+        start, stop = frame_range if frame_range is not None else (0, self.num_frames)
+        if max_frames is not None:
+            stop = min(stop, start + max_frames)
+        if not 0 <= start < stop <= self.num_frames or stop - start < 2:
+            raise DatasetError(f"frame range [{start}, {stop}) must hold at least 2 of the {self.num_frames} frames")
+        obs = self.observations
+        rows = np.arange(obs.frame_ptr[start], obs.frame_ptr[stop])
+        rows = rows[obs.landmark_ids[rows] % feature_stride == 0]
+        frames = obs.frames_of_rows()[rows] - start
+        kept = Observations.from_triplets(stop - start, frames, obs.landmark_ids[rows], obs.pixels[rows])
+        gt = None if self.gt_world_T_imu is None else self.gt_world_T_imu[start:stop]
+        return replace(self, timestamps=self.timestamps[start:stop], velocities=self.velocities[start:stop],
+                       observations=kept, gt_world_T_imu=gt)
+
+
+def require_shape(name: str, array: np.ndarray, shape: tuple) -> np.ndarray:
+    """Check ``array`` against ``shape`` (``None`` = any size) and that it is finite."""
+    array = np.asarray(array)
+    if array.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, array.shape)):
+        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        raise DatasetError(f"'{name}' has shape {array.shape}, expected {want}")
+    if not np.issubdtype(array.dtype, np.number):
+        raise DatasetError(f"'{name}' is not numeric (dtype {array.dtype})")
+    array = array.astype(float)
+    if not np.all(np.isfinite(array)):
+        raise DatasetError(f"'{name}' contains NaN or inf")
+    return array
+
+
+def time_vector(name: str, array: np.ndarray, T: int) -> np.ndarray:
+    """Timestamps stored as (T,), (1, T) or (T, 1), as a finite (T,) vector."""
+    array = np.asarray(array)
+    if array.size != T or array.ndim > 2 or (array.ndim == 2 and 1 not in array.shape):
+        raise DatasetError(f"'{name}' has shape {array.shape}, expected {T} timestamps to match the features")
+    return require_shape(name, array.reshape(T), (T,))
+
+
+def check_rigid(name: str, T: np.ndarray) -> np.ndarray:
+    T = require_shape(name, T, (4, 4))
+    R = T[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0 or not np.allclose(T[3], [0, 0, 0, 1]):
+        raise DatasetError(f"'{name}' is not a rigid transform (rotation not orthonormal or last row not [0 0 0 1])")
+    return T
+
+
+def check_timestamps(t: np.ndarray) -> np.ndarray:
+    t = np.asarray(t, dtype=float).ravel()
+    if t.size < 2:
+        raise DatasetError(f"need at least 2 timestamps, got {t.size}")
+    bad = np.flatnonzero(np.diff(t) <= 0)
+    if bad.size:
+        raise DatasetError(f"timestamps are not strictly increasing at frame {bad[0] + 1} "
+                           f"({t[bad[0]]:.6f} -> {t[bad[0] + 1]:.6f})")
+    return t
+
+
+def camera_from_K(name: str, K: np.ndarray, baseline: float, cam_T_imu: np.ndarray) -> StereoCamera:
+    K = require_shape(name, K, (3, 3))
+    b = float(require_shape("b", np.asarray(baseline).reshape(()), ()))
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise DatasetError(f"'{name}' has non-positive focal lengths")
+    if b <= 0:
+        raise DatasetError(f"stereo baseline must be positive, got {b}")
+    return StereoCamera(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), b, cam_T_imu)
+
+
+def build(name: str, release: str, timestamps, linear, angular, camera: StereoCamera, observations: Observations,
+          num_landmarks: int, gt_world_T_imu=None, gt_landmarks=None, gt_kind="ground truth") -> Dataset:
+    """Validate the pieces every layout has and assemble a `Dataset`.
+
+    ``linear`` and ``angular`` are (T, 3) body velocities; ground truth is optional.
+    """
+    t = check_timestamps(require_shape("timestamps", timestamps, (None,)))
+    T = t.size
+    v = require_shape("linear velocity", linear, (T, 3))
+    w = require_shape("angular velocity", angular, (T, 3))
+    if observations.frame_ptr.size != T + 1:
+        raise DatasetError(f"features cover {observations.frame_ptr.size - 1} frames but there are {T} timestamps")
+    if not np.all(np.isfinite(observations.pixels)):
+        raise DatasetError("'features' contains NaN or inf")
+    if gt_world_T_imu is not None:
+        gt_world_T_imu = require_shape("gt_world_T_imu", gt_world_T_imu, (T, 4, 4))
+    if gt_landmarks is not None:
+        gt_landmarks = np.asarray(gt_landmarks, dtype=float)
+        if gt_landmarks.shape != (num_landmarks, 3):
+            raise DatasetError(f"'gt_landmarks' has shape {gt_landmarks.shape}, expected ({num_landmarks}, 3)")
+    return Dataset(name, release, t, np.hstack([v, w]), camera, observations, int(num_landmarks),
+                   gt_world_T_imu, gt_landmarks, None if gt_world_T_imu is None else gt_kind)
+
+
+def dead_reckoning(timestamps: np.ndarray, velocities: np.ndarray, world_T_imu0: np.ndarray) -> np.ndarray:
+    """``T_{k+1} = T_k exp(tau_k u_k^)``, ``tau_k = t_{k+1} - t_k``: the poses (T, 4, 4)."""
+    steps = se3.exp(np.diff(timestamps)[:, None] * velocities[:-1])
+    poses = np.empty((timestamps.size, 4, 4))
+    poses[0] = world_T_imu0
+    for k, step in enumerate(steps):
+        poses[k + 1] = poses[k] @ step
+    return poses

@@ -1,0 +1,86 @@
+"""What every estimator shares: the frame stream it consumes, the noise models and gates, and its output.
+
+Estimators are fed one `Frame` at a time (`Estimator.process`) so that the bench runner can time
+each frame; they know nothing about files, plotting or timing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterator, Protocol
+
+import numpy as np
+
+from core.datasets.base import Dataset
+
+
+@dataclass(frozen=True)
+class Frame:
+    """Frame ``k`` at time ``t``; ``u`` (6,) with ``tau = t_k - t_{k-1}`` drives the step from ``k-1``
+    (``tau = 0`` and ``u = 0`` for the first frame). ``landmark_ids`` (n,), ``pixels`` (n, 4)."""
+
+    k: int
+    t: float
+    tau: float
+    u: np.ndarray
+    landmark_ids: np.ndarray
+    pixels: np.ndarray
+
+
+def frames(dataset: Dataset) -> Iterator[Frame]:
+    """The dataset as a stream: the velocity of frame ``k-1`` moves the state to frame ``k``."""
+    t, u = dataset.timestamps, dataset.velocities
+    for k in range(dataset.num_frames):
+        ids, px = dataset.observations.frame(k)
+        if k == 0:
+            yield Frame(0, float(t[0]), 0.0, np.zeros(6), ids, px)
+        else:
+            yield Frame(k, float(t[k]), float(t[k] - t[k - 1]), u[k - 1], ids, px)
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """Noise models and gates shared by every backend, so that their estimates are comparable.
+
+    Process noise is per second: the pose increment of a step of ``tau`` seconds has covariance
+    ``W = tau * diag(process_noise)`` in the right-perturbation tangent ``[dp; dtheta]``
+    (units m^2/s and rad^2/s). Pixel noise is iid on ``[uL, vL, uR, vR]``.
+    """
+
+    process_noise: tuple[float, ...] = (9e-4, 1e-4, 1e-4, 2.5e-7, 2.5e-7, 2.5e-7)
+    pixel_sigma: float = 1.0  # px
+    prior_sigma: tuple[float, ...] = (1e-3, 1e-3, 1e-3, 1e-4, 1e-4, 1e-4)  # first pose, m and rad
+    min_disparity: float = 0.5  # px; observations at or below are never used
+    max_depth: float = 120.0  # m; farther triangulations are never used
+
+    def W(self, tau: float) -> np.ndarray:
+        return tau * np.diag(self.process_noise)
+
+    @property
+    def prior_covariance(self) -> np.ndarray:
+        return np.diag(np.square(self.prior_sigma))
+
+
+@dataclass
+class Estimate:
+    """What an estimator returns: poses per input frame, landmarks by id, and its own counters.
+
+    ``world_T_imu`` (T, 4, 4) is the estimate of each pose right after its own frame (the online
+    estimate); ``smoothed_world_T_imu`` is the final smoothed one where a backend has it.
+    ``pose_cov`` (T, 6, 6) is in ``[dp; dtheta]`` (right perturbation); ``landmark_cov`` (L, 3, 3).
+    """
+
+    world_T_imu: np.ndarray
+    landmark_ids: np.ndarray
+    landmarks: np.ndarray
+    pose_cov: np.ndarray | None = None
+    landmark_cov: np.ndarray | None = None
+    smoothed_world_T_imu: np.ndarray | None = None
+    stats: dict = field(default_factory=dict)
+    per_frame: dict = field(default_factory=dict)  # arrays of length T, e.g. NIS per frame
+
+
+class Estimator(Protocol):
+    def process(self, frame: Frame) -> None: ...
+
+    def result(self) -> Estimate: ...
