@@ -1,0 +1,149 @@
+"""The `vislam` command line. User errors print one line on stderr and exit with code 2."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from core.datasets import BUILTINS, LAYOUTS, DatasetError
+
+EXIT_USER_ERROR = 2
+
+
+def _selection(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--feature-stride", type=int, default=1, metavar="K", help="keep every K-th landmark id")
+    parser.add_argument("--max-frames", type=int, default=None, metavar="N", help="use only the first N frames")
+
+
+def _config(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", type=Path, default=None, metavar="FILE", help="TOML overrides ([noise], [ekf], [isam2])")
+    parser.add_argument("--preset", default="default", help="base configuration: default or course")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="vislam", description="Stereo visual-inertial SLAM: SE(3) EKF and GTSAM iSAM2.")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log warnings and progress details")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("datasets", help="list built-in datasets and layouts, or check a dataset")
+    p.add_argument("--check", metavar="DATA", help="load DATA, print its statistics and the extrinsic self-check")
+
+    p = sub.add_parser("synth", help="write a synthetic drive with ground truth (2019/2020 layout)")
+    p.add_argument("out", type=Path, metavar="OUT.npz")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--preset", default="default", help="small, default or large (the size of 10.npz)")
+    p.add_argument("--frames", type=int, default=None)
+    p.add_argument("--outliers", type=float, default=None, metavar="FRACTION", help="fraction of outlier observations")
+
+    p = sub.add_parser("dump-config", help="print the resolved configuration as TOML")
+    _config(p)
+
+    p = sub.add_parser("run", help="run one backend and write its trajectory, landmarks and run summary")
+    p.add_argument("data", metavar="DATA", help="a dataset file or a built-in name")
+    p.add_argument("--backend", required=True, choices=["deadreckon", "ekf", "isam2", "batch"])
+    p.add_argument("--mode", default="slam", choices=["slam", "mapping", "deadreckon"], help="EKF mode")
+    p.add_argument("--out", type=Path, default=Path("results/run"), metavar="DIR")
+    _config(p)
+    _selection(p)
+
+    p = sub.add_parser("bench", help="dead reckoning, EKF and iSAM2 on each dataset: metrics, figures, report")
+    p.add_argument("data", nargs="*", metavar="DATA", help="dataset files or built-in names (default: synthetic kitti00-vo)")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR", help="default results/<timestamp> (+ results/latest)")
+    p.add_argument("--jobs", type=int, default=1, metavar="N", help="datasets run in N parallel processes")
+    _config(p)
+    _selection(p)
+    return parser
+
+
+def cmd_datasets(args) -> int:
+    from core import datasets
+    from core.extrinsic_check import check_extrinsic
+
+    if args.check is None:
+        print("built-in datasets:")
+        for name, (description, _) in BUILTINS.items():
+            print(f"  {name:16s} {description}")
+        print("file layouts:")
+        for release, module in LAYOUTS.items():
+            print(f"  {release:16s} keys: {', '.join(sorted(module.SIGNATURE))}")
+        return 0
+    dataset = datasets.load(args.check)
+    for key, value in dataset.statistics().items():
+        print(f"{key:30s} {value}")
+    check = check_extrinsic(dataset)
+    print(f"{'extrinsic check':30s} {check.summary()}")
+    return 0
+
+
+def cmd_synth(args) -> int:
+    from core.datasets import synthetic
+    from bench.files import StagedDir
+
+    if args.preset not in synthetic.PRESETS:
+        raise DatasetError(f"unknown synthetic preset '{args.preset}' (presets: {', '.join(synthetic.PRESETS)})")
+    overrides = {}
+    if args.frames is not None:
+        overrides["frames"] = args.frames
+    if args.outliers is not None:
+        if not 0.0 <= args.outliers < 1.0:
+            raise DatasetError(f"--outliers must be in [0, 1), got {args.outliers}")
+        overrides["outlier_fraction"] = args.outliers
+    if args.out.suffix != ".npz":
+        raise DatasetError(f"output must end in .npz, got {args.out}")
+    dataset = synthetic.generate(synthetic.preset(args.preset, seed=args.seed, **overrides), name=args.out.stem)
+    with StagedDir(args.out.parent) as stage:
+        synthetic.save(dataset, stage / args.out.name)
+    stats = dataset.statistics()
+    print(f"wrote {args.out}: {stats['frames']} frames, {stats['landmarks']} landmarks, {stats['observations']} observations")
+    return 0
+
+
+def cmd_dump_config(args) -> int:
+    from bench import config
+
+    print(config.to_toml(config.load(args.config, args.preset)), end="")
+    return 0
+
+
+def cmd_run(args) -> int:
+    from bench import config, runner
+    from core import datasets
+
+    cfg = config.load(args.config, args.preset)
+    dataset = datasets.load(args.data, feature_stride=args.feature_stride, max_frames=args.max_frames)
+    result = runner.run(dataset, args.backend, cfg, mode=args.mode)
+    runner.write(args.out, dataset, result, cfg)
+    print(f"{args.backend} on {dataset.name}: {dataset.num_frames} frames in {result.runtime_s:.2f} s "
+          f"(median {runner.frame_ms(result.frame_seconds)['median']:.2f} ms/frame), results in {args.out}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from bench import harness
+
+    return harness.main(args)
+
+
+COMMANDS = {"datasets": cmd_datasets, "synth": cmd_synth, "dump-config": cmd_dump_config, "run": cmd_run, "bench": cmd_bench}
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="vislam: %(message)s")
+    try:
+        return COMMANDS[args.command](args)
+    except DatasetError as exc:
+        print(f"vislam: error: {exc}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except OSError as exc:  # an unwritable --out, a file vanishing mid-read
+        print(f"vislam: error: {exc.strerror or exc}: {exc.filename or ''}".rstrip(": "), file=sys.stderr)
+        return EXIT_USER_ERROR
+    except KeyboardInterrupt:
+        print("vislam: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

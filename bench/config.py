@@ -1,0 +1,131 @@
+"""The resolved configuration of a run: frozen dataclasses, then a TOML file, then CLI flags.
+
+Sections: ``[noise]`` (`core.estimation.NoiseModel`, shared by every backend), ``[ekf]``
+(`filters.ekf.EKFConfig`) and ``[isam2]`` (`smoothers.isam2.ISAM2Config`). Every run writes the
+resolved config beside its results.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from core.datasets import DatasetError
+from core.estimation import NoiseModel
+from filters.ekf import EKFConfig
+from smoothers.isam2 import ISAM2Config
+
+
+class ConfigError(DatasetError):
+    """A user-facing problem with a config file or flag (one line, exit code 2)."""
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    noise: NoiseModel = field(default_factory=NoiseModel)
+    ekf: EKFConfig = field(default_factory=EKFConfig)
+    isam2: ISAM2Config = field(default_factory=ISAM2Config)
+
+
+STEP_S = 0.1  # the course data's 10 Hz: course values are per step, ours per second
+PRESETS = {
+    "default": RunConfig(),
+    # The course write-ups' values: landmark prior 5e-3 I, pose prior 1e-3 I, pixel variance 100,
+    # process noise diag(0.1, 0.01, 0.01, 1e-5, 1e-5, 1e-4) per 0.1 s step.
+    "course": RunConfig(
+        noise=NoiseModel(process_noise=tuple(v / STEP_S for v in (0.1, 0.01, 0.01, 1e-5, 1e-5, 1e-4)),
+                         pixel_sigma=10.0, prior_sigma=(1e-3**0.5,) * 6),
+        ekf=dataclasses.replace(EKFConfig(), landmark_init="constant", landmark_init_var=5e-3),
+    ),
+}
+
+
+def _coerce(name: str, value, annotation, current):
+    kind = type(current)
+    if isinstance(current, tuple):
+        if not isinstance(value, list) or len(value) != len(current):
+            raise ConfigError(f"config '{name}' must be a list of {len(current)} numbers")
+        return tuple(float(v) for v in value)
+    if current is None or kind is type(None):
+        return value
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"config '{name}' must be true or false")
+        return value
+    if kind in (int, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"config '{name}' must be a number")
+        return kind(value) if kind is float or float(value).is_integer() else value
+    if kind is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"config '{name}' must be a string")
+        return value
+    return value
+
+
+def override(obj, values: dict, prefix: str = ""):
+    """A copy of the dataclass ``obj`` with ``values`` (nested dicts for nested dataclasses) applied."""
+    fields = {f.name: f for f in dataclasses.fields(obj)}
+    changes = {}
+    for key, value in values.items():
+        name = f"{prefix}{key}"
+        if key not in fields:
+            raise ConfigError(f"unknown config key '{name}'")
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, dict):
+                raise ConfigError(f"config '{name}' must be a table")
+            changes[key] = override(current, value, name + ".")
+        else:
+            changes[key] = _coerce(name, value, fields[key].type, current)
+    try:
+        return dataclasses.replace(obj, **changes)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"config {prefix.rstrip('.') or 'file'}: {exc}") from None
+
+
+def load(path: Path | None = None, preset: str = "default") -> RunConfig:
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset '{preset}' (presets: {', '.join(PRESETS)})")
+    config = PRESETS[preset]
+    if path is not None:
+        try:
+            values = tomllib.loads(Path(path).read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"config file not found: {path}") from None
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+        config = override(config, values)
+    return config
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (tuple, list)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def to_toml(config: RunConfig) -> str:
+    """TOML of the resolved config (fields that are None are omitted: TOML has no null)."""
+    lines = []
+    for section in dataclasses.fields(config):
+        lines.append(f"[{section.name}]")
+        for f in dataclasses.fields(getattr(config, section.name)):
+            value = getattr(getattr(config, section.name), f.name)
+            if value is not None:
+                lines.append(f"{f.name} = {_toml_value(value)}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def as_dict(config: RunConfig) -> dict:
+    return dataclasses.asdict(config)

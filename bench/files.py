@@ -1,0 +1,93 @@
+"""Result files: TUM trajectories, landmark CSVs, JSON; staged so no half-written output is left.
+
+TUM: one row per frame, ``t tx ty tz qx qy qz qw`` of ``world_T_imu`` (the input's timestamps).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from core import se3
+from core.datasets import DatasetError
+
+
+def write_tum(path: Path, timestamps: np.ndarray, world_T_imu: np.ndarray) -> None:
+    q = se3.quat_wxyz_from_matrix(world_T_imu[:, :3, :3])
+    rows = np.column_stack([timestamps, world_T_imu[:, :3, 3], q[:, 1:], q[:, :1]])
+    np.savetxt(path, rows, fmt="%.9f", header="timestamp tx ty tz qx qy qz qw")
+
+
+def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Timestamps (T,) and ``world_T_imu`` (T, 4, 4) of a TUM file."""
+    rows = np.atleast_2d(np.loadtxt(path, comments="#"))
+    if rows.shape[1] != 8:
+        raise DatasetError(f"{path}: a TUM file has 8 columns, found {rows.shape[1]}")
+    T = np.tile(np.eye(4), (len(rows), 1, 1))
+    T[:, :3, :3] = se3.matrix_from_quat_wxyz(rows[:, [7, 4, 5, 6]])
+    T[:, :3, 3] = rows[:, 1:4]
+    return rows[:, 0], T
+
+
+def write_landmarks(path: Path, ids: np.ndarray, points: np.ndarray, cov: np.ndarray | None) -> None:
+    """``id,x,y,z`` and, with covariances, the upper triangle ``cxx,cxy,cxz,cyy,cyz,czz``."""
+    columns = ["id", "x", "y", "z"]
+    data = [ids.astype(float)[:, None], points]
+    if cov is not None:
+        iu = np.triu_indices(3)
+        columns += ["cxx", "cxy", "cxz", "cyy", "cyz", "czz"]
+        data.append(cov[:, iu[0], iu[1]])
+    table = np.hstack(data) if len(ids) else np.zeros((0, len(columns)))
+    with open(path, "w") as fh:
+        fh.write(",".join(columns) + "\n")
+        for row in table:
+            fh.write(f"{int(row[0])}," + ",".join(f"{v:.9g}" for v in row[1:]) + "\n")
+
+
+def read_landmarks(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    table = np.atleast_2d(np.loadtxt(path, delimiter=",", skiprows=1))
+    return table[:, 0].astype(np.int64), table[:, 1:4]
+
+
+def write_json(path: Path, data: dict) -> None:
+    path.write_text(json.dumps(data, indent=2, sort_keys=False, default=_json_default) + "\n")
+
+
+def _json_default(obj):
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.floating):
+        return None if not np.isfinite(obj) else float(obj)
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
+
+
+class StagedDir:
+    """Write into a hidden staging folder beside ``out``; move the files into ``out`` only on success."""
+
+    def __init__(self, out: Path):
+        self.out = Path(out)
+
+    def __enter__(self) -> Path:
+        self.out.parent.mkdir(parents=True, exist_ok=True)
+        self.stage = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.partial-", dir=self.out.parent))
+        return self.stage
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc_type is None:
+            self.out.mkdir(parents=True, exist_ok=True)
+            for item in self.stage.iterdir():
+                target = self.out / item.name
+                if target.is_dir() and not target.is_symlink():
+                    shutil.rmtree(target)
+                os.replace(item, target)
+        shutil.rmtree(self.stage, ignore_errors=True)
+        return False
