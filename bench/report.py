@@ -1,0 +1,97 @@
+"""`report.md` and a self-contained `report.html` (figures embedded as base64 PNG) from metrics.json."""
+
+from __future__ import annotations
+
+import base64
+import html
+from pathlib import Path
+
+
+def _f(value, digits=3) -> str:
+    if value is None:
+        return "—"
+    if isinstance(value, float):
+        return f"{value:.{digits}g}" if abs(value) < 1e4 else f"{value:.0f}"
+    return str(value)
+
+
+def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:
+    """(title, header, rows) of the report's tables."""
+    overview, backends, comp = [], [], []
+    for name, d in summary["datasets"].items():
+        overview.append([name, d["release"], _f(d["frames"]), _f(d["landmarks"]), _f(d["observations"]),
+                         _f(d["duration_s"]), d["ground_truth"] or "none"])
+        for b, m in d["backends"].items():
+            backends.append([name, b, _f(m["ate_m"]), _f(m["ate_se3_m"]), _f(m["rpe_m"]), _f(m.get("nees_mean")),
+                             _f(m["runtime_s"]), _f(m["frame_ms"]["median"]), _f(m["frame_ms"]["p95"]),
+                             _f(m["frame_ms"]["max"]), _f(m["real_time_factor"]), _f(m["peak_rss_mb"], 4),
+                             _f(m["landmarks"])])
+        c = d["comparison"]
+        comp.append([name, _f(c["traj_rmse_m"]), _f(c["traj_max_m"]), _f(c["d2_median"]), _f(c["d2_p95"]),
+                     _f(c["landmark_median_m"]), _f(c["landmark_within_3sigma"]), _f(c["common_landmarks"])])
+    return [
+        ("Datasets", ["dataset", "release", "frames", "landmarks", "observations", "duration [s]", "truth"], overview),
+        ("Backends", ["dataset", "backend", "ATE 4-DoF [m]", "ATE SE(3) [m]", "RPE [m]", "NEES", "runtime [s]",
+                      "median [ms]", "p95 [ms]", "max [ms]", "real-time ×", "peak RSS [MB]", "landmarks"], backends),
+        ("EKF vs iSAM2 (online)", ["dataset", "traj RMSE [m]", "traj max [m]", "pose d² median", "pose d² p95",
+                                   "landmark median [m]", "landmarks d²≤9", "common landmarks"], comp),
+    ]
+
+
+NOTES = [
+    "ATE: translation RMSE after position+yaw (4-DoF) or SE(3) alignment; RPE: translation RMSE over "
+    "segments of a tenth of the path. Against a *reference* (kitti00-vo's VO poses) they measure agreement, not accuracy.",
+    "EKF vs iSAM2: d² = e^T P_ekf^-1 e per pose, e = log(T_isam2^-1 T_ekf), with iSAM2's online estimate "
+    "(each pose right after its own frame); χ²(6) has median 5.35 and 95th percentile 12.59. "
+    "Landmarks: d² with the EKF's 3×3 covariance; d² ≤ 9 is expected for 97.1% under χ²(3).",
+    "Runtime per frame is wall time of one `process` call (perf_counter); peak RSS is that of the backend's own process.",
+]
+
+
+def markdown(summary: dict, figures: dict[str, list[tuple[str, str]]]) -> str:
+    lines = ["# vislam bench report", ""]
+    for title, header, rows in tables(summary):
+        lines += [f"## {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        lines += ["| " + " | ".join(r) + " |" for r in rows]
+        lines.append("")
+    lines += ["## Notes", ""] + [f"- {n}" for n in NOTES] + [""]
+    for name, figs in figures.items():
+        lines += [f"## {name}", ""]
+        for fname, caption in figs:
+            lines += [f"![{caption}]({fname})", "", f"*{caption}*", ""]
+    return "\n".join(lines)
+
+
+def _html(summary: dict, figures: dict[str, list[tuple[str, str]]], folder: Path) -> str:
+    esc = html.escape
+    parts = ["<!doctype html><html><head><meta charset='utf-8'><title>vislam bench report</title><style>",
+             "body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;color:#222}",
+             "table{border-collapse:collapse;margin:1em 0;font-size:13px}td,th{border:1px solid #ccc;padding:3px 7px;text-align:right}",
+             "th{background:#f3f3f3}td:first-child,td:nth-child(2){text-align:left}img{max-width:100%}figure{margin:1.5em 0}",
+             "figcaption{font-size:13px;color:#555}</style></head><body><h1>vislam bench report</h1>"]
+    for title, header, rows in tables(summary):
+        parts.append(f"<h2>{esc(title)}</h2><table><tr>" + "".join(f"<th>{esc(h)}</th>" for h in header) + "</tr>")
+        parts += ["<tr>" + "".join(f"<td>{esc(c)}</td>" for c in r) + "</tr>" for r in rows]
+        parts.append("</table>")
+    parts.append("<h2>Notes</h2><ul>" + "".join(f"<li>{esc(n)}</li>" for n in NOTES) + "</ul>")
+    for name, figs in figures.items():
+        parts.append(f"<h2>{esc(name)}</h2>")
+        for fname, caption in figs:
+            data = base64.b64encode((folder / fname).read_bytes()).decode()
+            parts.append(f"<figure><img alt='{esc(caption)}' src='data:image/png;base64,{data}'>"
+                         f"<figcaption>{esc(caption)}</figcaption></figure>")
+    parts.append("</body></html>")
+    return "\n".join(parts)
+
+
+def write(folder: Path, summary: dict, figures: dict[str, list[tuple[str, str]]]) -> None:
+    (folder / "report.md").write_text(markdown(summary, figures))
+    (folder / "report.html").write_text(_html(summary, figures, folder))
+
+
+def console_table(summary: dict) -> str:
+    _, header, rows = tables(summary)[1]
+    keep = [0, 1, 2, 6, 7, 11]
+    widths = [max(len(header[i]), *(len(r[i]) for r in rows)) for i in keep]
+    fmt = "  ".join(f"{{:{w}}}" for w in widths)
+    return "\n".join([fmt.format(*(header[i] for i in keep))] + [fmt.format(*(r[i] for i in keep)) for r in rows])
