@@ -49,7 +49,7 @@ PRESETS = {
     "default": SyntheticConfig(),
     "small": SyntheticConfig(frames=120),
     # The size of 10.npz: T=3026 frames, M~13k landmarks, ~70 observations per frame.
-    "large": SyntheticConfig(frames=3026, landmarks_per_m=2.6, max_depth=24.0),
+    "large": SyntheticConfig(frames=3026, landmarks_per_m=2.9, max_depth=28.0),
 }
 
 
