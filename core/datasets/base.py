@@ -140,12 +140,22 @@ def time_vector(name: str, array: np.ndarray, T: int) -> np.ndarray:
     return require_shape(name, array.reshape(T), (T,))
 
 
+def orthonormalised(T: np.ndarray) -> np.ndarray:
+    """``T`` with its rotation projected onto SO(3) (``U V^T`` of its SVD): calibration files carry
+    rotations to a few digits only, and a non-rigid extrinsic makes projection and triangulation disagree."""
+    u, _, vt = np.linalg.svd(T[:3, :3])
+    out = np.array(T, dtype=float)
+    out[:3, :3] = u @ vt
+    return out
+
+
 def check_rigid(name: str, T: np.ndarray) -> np.ndarray:
+    """A rigid 4x4 transform (rotation orthonormal to 1e-3, last row [0 0 0 1]), returned orthonormalised."""
     T = require_shape(name, T, (4, 4))
     R = T[:3, :3]
     if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0 or not np.allclose(T[3], [0, 0, 0, 1]):
         raise DatasetError(f"'{name}' is not a rigid transform (rotation not orthonormal or last row not [0 0 0 1])")
-    return T
+    return orthonormalised(T)
 
 
 def check_timestamps(t: np.ndarray) -> np.ndarray:

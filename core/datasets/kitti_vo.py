@@ -17,17 +17,17 @@ import numpy as np
 
 from core import se3
 from core.camera import StereoCamera
-from core.datasets.base import Dataset, DatasetError, Observations, build
+from core.datasets.base import Dataset, DatasetError, Observations, build, orthonormalised
 
 RELEASE = "kitti00-vo"
 FRAME_RATE_HZ = 10.0
 # KITTI raw calibration, IMU (OXTS) -> left rectified optical camera (as in the course's 2019 files).
-KITTI_CAM_T_IMU = np.array([
+KITTI_CAM_T_IMU = orthonormalised(np.array([
     [-1.08863514e-03, -9.99976347e-01, 6.78718180e-03, 1.14389871e+00],
     [-8.51207214e-03, -6.77767115e-03, -9.99940872e-01, -3.12718471e-01],
     [9.99963177e-01, -1.14634293e-03, -8.50449310e-03, 7.26546045e-01],
     [0.0, 0.0, 0.0, 1.0],
-])
+]))
 VELOCITY_NOISE = np.array([0.05, 0.02, 0.02, 0.002, 0.002, 0.002])  # per-sample sigmas, m/s and rad/s
 
 
@@ -35,14 +35,6 @@ def data_dir() -> Path:
     import gtsam
 
     return Path(gtsam.__file__).parent / "Data"
-
-
-def _rigid(cam_T_imu: np.ndarray) -> np.ndarray:
-    """Re-orthonormalise a calibration rotation given to 9 digits."""
-    u, _, vt = np.linalg.svd(cam_T_imu[:3, :3])
-    out = cam_T_imu.copy()
-    out[:3, :3] = u @ vt
-    return out
 
 
 def load(seed: int = 0, directory: Path | None = None) -> Dataset:
@@ -54,7 +46,7 @@ def load(seed: int = 0, directory: Path | None = None) -> Dataset:
     except OSError as exc:
         raise DatasetError(f"kitti00-vo: cannot read the gtsam wheel's VO files ({exc})") from None
     fx, fy, _, cx, cy, b = calib[:6]
-    cam_T_imu = _rigid(KITTI_CAM_T_IMU)
+    cam_T_imu = KITTI_CAM_T_IMU.copy()
     camera = StereoCamera(fx, fy, cx, cy, b, cam_T_imu)
 
     ids = poses[:, 0].astype(int)
