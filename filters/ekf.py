@@ -1,0 +1,259 @@
+"""The SE(3) EKF of the course write-ups: dead reckoning, landmark mapping and full visual-inertial SLAM.
+
+Prediction (:func:`filters.prediction.motion`): ``mu <- mu exp(tau u^)``, ``Sigma_pose <- A Sigma_pose A^T + W``
+and ``Sigma_{pose,m} <- A Sigma_{pose,m}`` with ``A = exp(-tau ad(u))``; ``W = tau diag(process_noise)``
+(per second, :class:`core.estimation.NoiseModel`). Update with all accepted observations of a frame at
+once, ``z = M pi(cam_T_imu T^-1 m)`` (:mod:`filters.ekf_update`); the pose is corrected on the right,
+``mu <- mu exp((K r)_pose^)``, the landmarks additively.
+
+Cost is bounded by the landmarks in view: landmarks not seen for ``retire_after`` frames are
+marginalised by dropping their rows and columns, which is exact for a Gaussian. As long as a retired
+landmark is never observed again, the trajectory and the active landmarks are therefore identical to
+those of the joint EKF that keeps every landmark; a retired landmark keeps its estimate at retirement
+(the joint EKF would still move it through its correlation with the pose). A retired id that is seen
+again is re-initialised as a new landmark and counted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from core import se3
+from core.camera import StereoCamera
+from core.estimation import Estimate, Frame, NoiseModel
+from filters import ekf_update as upd
+from filters.prediction import motion
+
+MODES = ("deadreckon", "mapping", "slam")
+LANDMARK_INITS = ("triangulation", "constant")
+STAT_KEYS = ("observations", "observations_used", "gated_disparity_depth", "gated_chi2", "behind_camera",
+             "landmarks_initialised", "landmarks_reinitialised", "landmarks_retired", "numerical_failures")
+_UNSEEN, _ACTIVE, _RETIRED = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class EKFConfig:
+    """Filter settings; the noise models and the disparity/depth gates are in :class:`NoiseModel`.
+
+    - ``mode``: ``"deadreckon"`` (prediction only), ``"mapping"`` (pose from the prediction, each
+      landmark its own 3x3 covariance, updated independently) or ``"slam"`` (joint pose + landmarks).
+    - ``landmark_init``: ``"triangulation"`` (stereo triangulation at the first valid sighting, covariance
+      ``G R G^T + Hx Sigma_pose Hx^T`` and cross-covariance ``Hx Sigma_pose,.``; in mapping mode the pose is
+      given, so only ``G R G^T``) or ``"constant"`` (``landmark_init_var I``, uncorrelated; course: 5e-3).
+    - ``landmark_init_var``: m^2 per axis, used by ``"constant"`` only.
+    - ``chi2_probability``: per-observation Mahalanobis gate ``d2 <= chi2_4^-1(p)`` with the
+      observation's own 4x4 innovation covariance; ``None`` disables it.
+    - ``retire_after``: frames without a sighting after which a landmark is marginalised (its rows and
+      columns dropped, last mean and covariance kept in the map); ``None`` keeps every landmark.
+    - ``min_predicted_depth``: m; an observation whose landmark is predicted at a smaller depth in the
+      left camera (behind it, or so close that the Jacobian blows up) is never used (``behind_camera``).
+    - ``joseph``: Joseph-form covariance update instead of ``P - K S K^T`` (both symmetrised).
+    """
+
+    mode: str = "slam"
+    landmark_init: str = "triangulation"
+    landmark_init_var: float = 5e-3
+    chi2_probability: float | None = 0.999
+    retire_after: int | None = 3
+    min_predicted_depth: float = 0.1
+    joseph: bool = False
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"EKF mode must be one of {MODES}, got {self.mode!r}")
+        if self.landmark_init not in LANDMARK_INITS:
+            raise ValueError(f"landmark_init must be one of {LANDMARK_INITS}, got {self.landmark_init!r}")
+        if not self.landmark_init_var > 0:
+            raise ValueError(f"landmark_init_var must be positive, got {self.landmark_init_var}")
+        if self.chi2_probability is not None:
+            upd.chi2_quantile_4dof(self.chi2_probability)  # validates the range
+        if self.retire_after is not None and self.retire_after < 1:
+            raise ValueError(f"retire_after must be >= 1 frame or None, got {self.retire_after}")
+        if not self.min_predicted_depth >= 0:
+            raise ValueError(f"min_predicted_depth must be >= 0 m, got {self.min_predicted_depth}")
+
+    @property
+    def chi2_gate(self) -> float:
+        return np.inf if self.chi2_probability is None else upd.chi2_quantile_4dof(self.chi2_probability)
+
+
+class EKF:
+    """The filter as an `Estimator`: feed frames in order with :meth:`process`, read :meth:`result`.
+
+    State: the pose ``mu`` with the joint covariance ``P`` (pose rows first, then 3 rows per active
+    landmark in the order of ``_active``) in SLAM mode; the 6x6 pose covariance only otherwise.
+    Landmark means (and, outside SLAM or once retired, their 3x3 covariances) live in arrays indexed
+    by landmark id.
+    """
+
+    def __init__(self, camera: StereoCamera, world_T_imu0: np.ndarray, noise: NoiseModel = NoiseModel(),
+                 config: EKFConfig = EKFConfig()):
+        self.camera, self.noise, self.config = camera, noise, config
+        self._pixel_var = float(noise.pixel_sigma) ** 2
+        self._gate = config.chi2_gate
+        self.mu = np.asarray(world_T_imu0, dtype=float).copy()
+        self.P = noise.prior_covariance
+        self._active = np.zeros(0, dtype=np.int64)  # active landmark ids, in state order (SLAM)
+        self._status = np.zeros(0, dtype=np.int8)  # by id: unseen / active / retired
+        self._last_seen = np.zeros(0, dtype=np.int64)
+        self._mean = np.zeros((0, 3))
+        self._cov = np.zeros((0, 3, 3))  # mapping: the state; SLAM: retired landmarks only
+        self._slot = np.zeros(0, dtype=np.int64)  # by id: index in _active
+        self.stats = dict.fromkeys(STAT_KEYS, 0)
+        self._poses, self._pose_covs, self._nis, self._nis_dof, self._state_dim = [], [], [], [], []
+
+    # --- the frame loop ---------------------------------------------------------------------------
+
+    def process(self, frame: Frame) -> None:
+        if frame.k > 0:
+            self._predict(np.asarray(frame.u, dtype=float), frame.tau)
+        nis, dof = 0.0, 0
+        if self.config.mode != "deadreckon" and len(frame.landmark_ids):
+            ids = np.asarray(frame.landmark_ids, dtype=np.int64)
+            nis, dof = self._observe(frame.k, ids, np.asarray(frame.pixels, dtype=float))
+        self._poses.append(self.mu.copy())
+        self._pose_covs.append(self.P[:6, :6].copy())
+        self._nis.append(nis)
+        self._nis_dof.append(dof)
+        self._state_dim.append(len(self.P))
+
+    def _predict(self, u: np.ndarray, tau: float) -> None:
+        """``Sigma <- F Sigma F^T + W`` with ``F = diag(A, I)``: only the pose rows and columns change."""
+        self.mu, A = motion(self.mu, u, tau)
+        P = self.P
+        P[:6] = A @ P[:6]
+        P[:, :6] = P[:, :6] @ A.T
+        P[:6, :6] += self.noise.W(tau)
+        P[:6, :6] = 0.5 * (P[:6, :6] + P[:6, :6].T)
+
+    def _observe(self, k: int, ids: np.ndarray, z: np.ndarray) -> tuple[float, int]:
+        """Gate, update with the landmarks in the state, initialise the new ones, retire the stale ones."""
+        self._grow(int(ids.max()) + 1)
+        self.stats["observations"] += len(ids)
+        ok = self.camera.valid(z, self.noise.min_disparity, self.noise.max_depth)
+        self.stats["gated_disparity_depth"] += int(np.count_nonzero(~ok))
+        status = self._status[ids]
+        active = status == _ACTIVE
+        self._last_seen[ids[active]] = k
+        use = active & ok
+        nis, dof = self._update(ids[use], z[use]) if use.any() else (0.0, 0)
+        new = ok & ~active
+        if new.any():
+            self._initialise(k, ids[new], z[new], status[new] == _RETIRED)
+        if self.config.retire_after is not None:
+            self._retire(k - self.config.retire_after)
+        return nis, dof
+
+    def _update(self, ids: np.ndarray, z: np.ndarray) -> tuple[float, int]:
+        depth = self.camera.world_to_camera(self.mu, self._mean[ids])[:, 2]
+        front = depth > self.config.min_predicted_depth
+        self.stats["behind_camera"] += int(np.count_nonzero(~front))
+        ids, z = ids[front], z[front]
+        if not len(ids):
+            return 0.0, 0
+        z_hat, H_pose, H_landmark = self.camera.jacobians(self.mu, self._mean[ids])
+        r = z - z_hat
+        try:
+            if self.config.mode == "slam":
+                return self._joint_update(ids, r, H_pose, H_landmark)
+            return self._mapping_update(ids, r, H_landmark)
+        except np.linalg.LinAlgError:
+            self.stats["numerical_failures"] += 1  # the frame's update is skipped; the state is untouched
+            return 0.0, 0
+
+    def _joint_update(self, ids, r, H_pose, H_landmark) -> tuple[float, int]:
+        rows = upd.landmark_rows(self._slot[ids])
+        S = upd.observation_covariances(self.P, H_pose, H_landmark, rows, self._pixel_var)
+        keep = upd.mahalanobis(S, r) <= self._gate
+        if not keep.any():
+            self.stats["gated_chi2"] += len(ids)
+            return 0.0, 0
+        dx, P, nis = upd.joint_update(self.P, H_pose[keep], H_landmark[keep], rows[keep], r[keep],
+                                      self._pixel_var, self.config.joseph)
+        if not (np.all(np.isfinite(dx)) and np.all(np.isfinite(P))):
+            raise np.linalg.LinAlgError("non-finite EKF update")
+        self.mu = self.mu @ se3.exp(dx[:6])
+        self._mean[self._active] += dx[6:].reshape(-1, 3)
+        self.P = P
+        return self._count_used(keep, nis)
+
+    def _mapping_update(self, ids, r, H_landmark) -> tuple[float, int]:
+        dm, P, d2 = upd.independent_updates(self._cov[ids], H_landmark, r, self._pixel_var, self.config.joseph)
+        if not (np.all(np.isfinite(dm)) and np.all(np.isfinite(P))):
+            raise np.linalg.LinAlgError("non-finite EKF update")
+        keep = d2 <= self._gate
+        self._mean[ids[keep]] += dm[keep]
+        self._cov[ids[keep]] = P[keep]
+        return self._count_used(keep, float(d2[keep].sum()))
+
+    def _count_used(self, keep: np.ndarray, nis: float) -> tuple[float, int]:
+        used = int(np.count_nonzero(keep))
+        self.stats["observations_used"] += used
+        self.stats["gated_chi2"] += len(keep) - used
+        return nis, 4 * used
+
+    def _initialise(self, k: int, ids: np.ndarray, z: np.ndarray, again: np.ndarray) -> None:
+        """Stereo triangulation from the current (updated) pose; see `EKFConfig.landmark_init`."""
+        m, pixel_cov, Hx = self.camera.triangulate(self.mu, z, self._pixel_var)
+        n = len(ids)
+        if self.config.landmark_init == "constant":
+            pixel_cov, Hx = np.broadcast_to(self.config.landmark_init_var * np.eye(3), (n, 3, 3)), np.zeros((n, 3, 6))
+        if self.config.mode == "slam":
+            self.P = upd.augment(self.P, Hx, pixel_cov)
+            self._slot[ids] = len(self._active) + np.arange(n)
+        else:
+            self._cov[ids] = pixel_cov
+        self._active = np.concatenate([self._active, ids])
+        self._mean[ids] = m
+        self._status[ids] = _ACTIVE
+        self._last_seen[ids] = k
+        self.stats["landmarks_reinitialised"] += int(np.count_nonzero(again))
+        self.stats["landmarks_initialised"] += int(np.count_nonzero(~again))
+
+    def _retire(self, last_frame: int) -> None:
+        """Marginalise the landmarks last seen at or before ``last_frame``: drop their rows and columns."""
+        old = self._last_seen[self._active] <= last_frame
+        if not old.any():
+            return
+        gone, kept = self._active[old], self._active[~old]
+        if self.config.mode == "slam":
+            self._cov[gone] = self._landmark_blocks(gone)
+            keep_rows = np.concatenate([np.arange(6), upd.landmark_rows(self._slot[kept]).ravel()])
+            self.P = self.P[np.ix_(keep_rows, keep_rows)]
+            self._slot[kept] = np.arange(len(kept))
+        self._active = kept
+        self._status[gone] = _RETIRED
+        self.stats["landmarks_retired"] += len(gone)
+
+    # --- bookkeeping ------------------------------------------------------------------------------
+
+    def _landmark_blocks(self, ids: np.ndarray) -> np.ndarray:
+        rows = upd.landmark_rows(self._slot[ids])
+        return self.P[rows[:, :, None], rows[:, None, :]]
+
+    def _grow(self, size: int) -> None:
+        """Make the by-id arrays hold ids below ``size`` (capacity doubles)."""
+        have = len(self._status)
+        if size <= have:
+            return
+        extra = max(size, 2 * have) - have
+        self._status = np.concatenate([self._status, np.zeros(extra, dtype=np.int8)])
+        self._last_seen = np.concatenate([self._last_seen, np.zeros(extra, dtype=np.int64)])
+        self._slot = np.concatenate([self._slot, np.zeros(extra, dtype=np.int64)])
+        self._mean = np.concatenate([self._mean, np.zeros((extra, 3))])
+        self._cov = np.concatenate([self._cov, np.zeros((extra, 3, 3))])
+
+    def result(self) -> Estimate:
+        """Poses and 6x6 covariances per frame; every landmark ever initialised (active: current, retired: last)."""
+        cov = self._cov.copy()
+        if self.config.mode == "slam" and len(self._active):
+            cov[self._active] = self._landmark_blocks(self._active)
+        ids = np.flatnonzero(self._status != _UNSEEN)
+        return Estimate(
+            world_T_imu=np.array(self._poses), landmark_ids=ids, landmarks=self._mean[ids].copy(),
+            pose_cov=np.array(self._pose_covs), landmark_cov=cov[ids],
+            stats={key: int(value) for key, value in self.stats.items()},
+            per_frame={"nis": np.array(self._nis), "nis_dof": np.array(self._nis_dof, dtype=np.int64),
+                       "state_dim": np.array(self._state_dim, dtype=np.int64)})

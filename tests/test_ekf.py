@@ -1,0 +1,368 @@
+"""The SE(3) EKF: update maths against numeric Jacobians and the textbook formulas, the marginalised
+filter against a dense joint EKF, gates, modes and accuracy on synthetic drives."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from unittest import mock
+
+import numpy as np
+import pytest
+
+from core import se3
+from core.datasets import synthetic
+from core.estimation import Frame, NoiseModel, frames
+from filters import ekf_update as upd
+from filters.ekf import EKF, EKFConfig
+from filters.prediction import DeadReckoning, motion
+
+camera = synthetic.kitti_camera()
+
+
+def run(dataset, noise=NoiseModel(), config=None, **fields):
+    ekf = EKF(dataset.camera, dataset.initial_world_T_imu, noise, config or EKFConfig(**fields))
+    for frame in frames(dataset):
+        ekf.process(frame)
+    return ekf.result()
+
+
+def ate(estimate, dataset) -> float:
+    """Translation RMSE; estimates and truth share the world frame (the first pose is the truth's)."""
+    err = estimate.world_T_imu[:, :3, 3] - dataset.gt_world_T_imu[:, :3, 3]
+    return float(np.sqrt(np.mean(np.sum(err**2, axis=1))))
+
+
+def dense_h(H_pose, H_landmark, rows, D):
+    H = np.zeros((4 * len(H_pose), D))
+    for i in range(len(H_pose)):
+        H[4 * i : 4 * i + 4, :6] = H_pose[i]
+        H[4 * i : 4 * i + 4, rows[i]] = H_landmark[i]
+    return H
+
+
+def random_covariance(rng, D):
+    A = rng.normal(size=(D, D))
+    return A @ A.T / D + 0.05 * np.eye(D)
+
+
+@pytest.fixture(scope="module")
+def view(noise_free_drive):
+    """A pose of the drive, the landmarks it sees, and a state of 9 landmarks in shuffled slots."""
+    k = 30
+    ids, z = noise_free_drive.observations.frame(k)
+    ids, z = ids[:6], z[:6]
+    slots = np.random.default_rng(0).permutation(9)[:6]  # 3 state landmarks are not observed
+    m_state = np.random.default_rng(1).normal(size=(9, 3)) * 5
+    m_state[slots] = noise_free_drive.gt_landmarks[ids]
+    return noise_free_drive.gt_world_T_imu[k], m_state, slots, z
+
+
+# --- update maths -------------------------------------------------------------------------------
+
+
+def test_stacked_jacobian_matches_finite_differences(view):
+    """``H = [H_pose, H_landmarks]`` as the update applies it (``H I``) against central differences
+    of the stacked prediction ``z(x)`` over the right pose perturbation and every state landmark."""
+    mu, m_state, slots, _ = view
+    D = 6 + 3 * len(m_state)
+    _, H_pose, H_landmark = camera.jacobians(mu, m_state[slots])
+    H = upd.jacobian_product(np.eye(D), H_pose, H_landmark, upd.landmark_rows(slots))
+
+    def z_of(dx):
+        m = m_state + dx[6:].reshape(-1, 3)
+        return camera.project(mu @ se3.exp(dx[:6]), m[slots]).ravel()
+
+    eps = 1e-6
+    numeric = np.column_stack([(z_of(eps * e) - z_of(-eps * e)) / (2 * eps) for e in np.eye(D)])
+    assert np.abs(numeric).max() > 10  # the pixels do depend on the state
+    assert np.allclose(H, numeric, rtol=1e-6, atol=1e-6 * np.abs(numeric).max())
+    assert np.all(H[:, 6:].reshape(-1, 9, 3)[:, np.setdiff1d(np.arange(9), slots)] == 0)
+
+
+@pytest.mark.parametrize("joseph", [False, True])
+def test_joint_update_equals_textbook_ekf(view, joseph):
+    """``K = P H^T S^-1``, ``dx = K r``, ``P+ = P - K S K^T``, NIS ``r^T S^-1 r`` with the dense 4-row ``H``."""
+    mu, m_state, slots, z = view
+    rng = np.random.default_rng(2)
+    D = 6 + 3 * len(m_state)
+    P = random_covariance(rng, D) * 1e-2
+    z_hat, H_pose, H_landmark = camera.jacobians(mu, m_state[slots])
+    r = rng.normal(size=z_hat.shape) * 2.0
+    rows = upd.landmark_rows(slots)
+    pixel_var = 1.7
+    dx, P_new, nis = upd.joint_update(P, H_pose, H_landmark, rows, r, pixel_var, joseph)
+
+    H = dense_h(H_pose, H_landmark, rows, D)
+    S = H @ P @ H.T + pixel_var * np.eye(len(H))
+    K = np.linalg.solve(S, H @ P).T
+    assert np.allclose(dx, K @ r.ravel(), rtol=1e-9, atol=1e-12)
+    assert np.allclose(P_new, P - K @ S @ K.T, rtol=1e-9, atol=1e-12)
+    assert nis == pytest.approx(r.ravel() @ np.linalg.solve(S, r.ravel()), rel=1e-9)
+    assert np.array_equal(P_new, P_new.T)
+    assert np.linalg.eigvalsh(P_new).min() > 0
+    # per-observation innovation covariances are the 4x4 diagonal blocks of S
+    S_i = upd.observation_covariances(P, H_pose, H_landmark, rows, pixel_var)
+    assert np.allclose(S_i, [S[4 * i : 4 * i + 4, 4 * i : 4 * i + 4] for i in range(len(slots))], rtol=1e-10)
+
+
+@pytest.mark.parametrize("joseph", [False, True])
+def test_independent_updates_equal_textbook(view, joseph):
+    mu, m_state, slots, _ = view
+    rng = np.random.default_rng(3)
+    P = np.array([random_covariance(rng, 3) for _ in slots]) * 0.1
+    _, _, H_landmark = camera.jacobians(mu, m_state[slots])
+    r = rng.normal(size=(len(slots), 4))
+    dm, P_new, d2 = upd.independent_updates(P, H_landmark, r, 2.0, joseph)
+    for i, (Pi, Hi, ri) in enumerate(zip(P, H_landmark, r)):
+        S = Hi @ Pi @ Hi.T + 2.0 * np.eye(4)
+        K = np.linalg.solve(S, Hi @ Pi).T
+        assert np.allclose(dm[i], K @ ri, rtol=1e-9, atol=1e-12)
+        assert np.allclose(P_new[i], Pi - K @ S @ K.T, rtol=1e-9, atol=1e-14)
+        assert d2[i] == pytest.approx(ri @ np.linalg.solve(S, ri), rel=1e-9)
+
+
+def test_augment_is_the_linearised_joint_covariance():
+    """``[x; g(x, z)]`` with ``dg/dx = [Hx, 0]``, ``dg/dz = G``: ``J_x P J_x^T + blockdiag(G R G^T)``."""
+    rng = np.random.default_rng(4)
+    D, n = 12, 3
+    P = random_covariance(rng, D)
+    Hx = rng.normal(size=(n, 3, 6))
+    pixel_cov = np.array([random_covariance(rng, 3) for _ in range(n)])
+    J = np.vstack([np.eye(D), np.hstack([Hx.reshape(3 * n, 6), np.zeros((3 * n, D - 6))])])
+    expected = J @ P @ J.T
+    for j in range(n):
+        expected[D + 3 * j : D + 3 * j + 3, D + 3 * j : D + 3 * j + 3] += pixel_cov[j]
+    assert np.allclose(upd.augment(P, Hx, pixel_cov), expected, rtol=1e-12, atol=1e-12)
+
+
+def test_lower_triangular_solve():
+    rng = np.random.default_rng(5)
+    L = np.linalg.cholesky(random_covariance(rng, 150))
+    B = rng.normal(size=(150, 7))
+    assert np.allclose(L @ upd.solve_lower(L, B), B, atol=1e-12)
+
+
+def test_chi2_quantile_4dof():
+    assert upd.chi2_quantile_4dof(0.95) == pytest.approx(9.487729036781154, rel=1e-12)
+    assert upd.chi2_quantile_4dof(0.999) == pytest.approx(18.46682695290317, rel=1e-12)
+    with pytest.raises(ValueError):
+        EKFConfig(chi2_probability=1.0)
+
+
+# --- the filter ---------------------------------------------------------------------------------
+
+
+class DenseJointEKF:
+    """Reference: the textbook joint EKF that keeps every landmark, dense ``H`` over the whole state,
+    ``K = P H^T S^-1`` by a dense solve; the same gates and triangulation as the filter under test."""
+
+    def __init__(self, camera, world_T_imu0, noise: NoiseModel, config: EKFConfig):
+        self.camera, self.noise, self.config = camera, noise, config
+        self.mu, self.P = world_T_imu0.copy(), noise.prior_covariance
+        self.m = np.zeros((0, 3))
+        self.slot: dict[int, int] = {}
+        self.poses = []
+
+    def process(self, frame: Frame):
+        D = len(self.P)
+        if frame.k > 0:
+            self.mu, A = motion(self.mu, frame.u, frame.tau)
+            F = np.eye(D)
+            F[:6, :6] = A
+            self.P = F @ self.P @ F.T
+            self.P[:6, :6] += self.noise.W(frame.tau)
+        var = self.noise.pixel_sigma**2
+        ok = self.camera.valid(frame.pixels, self.noise.min_disparity, self.noise.max_depth)
+        known = np.array([i in self.slot for i in frame.landmark_ids], dtype=bool)
+        ids, z = frame.landmark_ids[ok & known], frame.pixels[ok & known]
+        slots = np.array([self.slot[i] for i in ids], dtype=np.int64)
+        front = self.camera.world_to_camera(self.mu, self.m[slots])[:, 2] > self.config.min_predicted_depth
+        slots, z = slots[front], z[front]
+        if len(slots):
+            z_hat, H_pose, H_landmark = self.camera.jacobians(self.mu, self.m[slots])
+            H, r = dense_h(H_pose, H_landmark, upd.landmark_rows(slots), D), (z - z_hat)
+            keep = np.array([r[i] @ np.linalg.solve(Hi @ self.P @ Hi.T + var * np.eye(4), r[i]) <= self.config.chi2_gate
+                             for i, Hi in enumerate(H.reshape(len(slots), 4, D))])
+            H, r = H[np.repeat(keep, 4)], r[keep].ravel()
+        if len(slots) and keep.any():
+            S = H @ self.P @ H.T + var * np.eye(len(H))
+            K = np.linalg.solve(S, H @ self.P).T
+            dx = K @ r
+            self.mu = self.mu @ se3.exp(dx[:6])
+            self.m = self.m + dx[6:].reshape(-1, 3)
+            self.P = self.P - K @ S @ K.T
+            self.P = 0.5 * (self.P + self.P.T)
+        new = ok & ~known
+        for i, zi in zip(frame.landmark_ids[new], frame.pixels[new]):
+            m, cov, Hx = self.camera.triangulate(self.mu, zi[None], var)
+            D = len(self.P)
+            cross = Hx[0] @ self.P[:6]
+            P = np.zeros((D + 3, D + 3))
+            P[:D, :D], P[D:, :D], P[:D, D:] = self.P, cross, cross.T
+            P[D:, D:] = Hx[0] @ self.P[:6, :6] @ Hx[0].T + cov[0]
+            self.P, self.m, self.slot[int(i)] = P, np.vstack([self.m, m]), len(self.m)
+        self.poses.append(self.mu.copy())
+
+
+def test_marginalised_filter_equals_dense_joint_ekf(small_drive):
+    data = small_drive.select(max_frames=50)
+    config = EKFConfig(retire_after=2)
+    ekf = run(data, config=config)
+    assert ekf.stats["landmarks_retired"] > 50  # marginalisation happened ...
+    assert ekf.stats["landmarks_reinitialised"] == 0  # ... and no retired landmark came back
+    assert ekf.per_frame["state_dim"][-1] == 6 + 3 * (len(ekf.landmark_ids) - ekf.stats["landmarks_retired"])
+    reference = DenseJointEKF(data.camera, data.initial_world_T_imu, NoiseModel(), config)
+    for frame in frames(data):
+        reference.process(frame)
+    assert np.abs(ekf.world_T_imu - np.array(reference.poses)).max() < 1e-9
+    # the filter's own no-retirement mode is the same dense filter
+    kept = run(data, retire_after=None, chi2_probability=config.chi2_probability)
+    assert kept.stats["landmarks_retired"] == 0
+    assert np.abs(kept.world_T_imu - ekf.world_T_imu).max() < 1e-9
+    # active landmarks at the end are the joint EKF's too
+    final = [i for i in ekf.landmark_ids if i in data.observations.frame(data.num_frames - 1)[0]]
+    ref_m = reference.m[[reference.slot[i] for i in final]]
+    assert np.abs(ekf.landmarks[np.searchsorted(ekf.landmark_ids, final)] - ref_m).max() < 1e-9
+
+
+@pytest.fixture(scope="module")
+def rigid_noise_free_drive():
+    """The noise-free drive with the KITTI extrinsic's rotation made orthonormal (as given it is off by
+    1.4e-7, so projection and triangulation disagree by ~3e-5 px and the truth is not a fixed point)."""
+    cam = synthetic.kitti_camera()
+    U, _, Vt = np.linalg.svd(cam.cam_T_imu[:3, :3])
+    cam_T_imu = cam.cam_T_imu.copy()
+    cam_T_imu[:3, :3] = U @ Vt
+    cfg = synthetic.preset("small", pixel_sigma=0.0, velocity_noise_density=(0.0,) * 6, velocity_bias=(0.0,) * 6)
+    with mock.patch.object(synthetic, "kitti_camera", lambda: replace(cam, cam_T_imu=cam_T_imu)):
+        return synthetic.generate(cfg, name="noise-free-rigid")
+
+
+def test_noise_free_drive_stays_on_the_truth(rigid_noise_free_drive):
+    data = rigid_noise_free_drive
+    noise = NoiseModel(process_noise=(1e-10,) * 6, pixel_sigma=1e-3, prior_sigma=(1e-9,) * 6)
+    est = run(data, noise)
+    gt = data.gt_world_T_imu
+    assert np.abs(est.world_T_imu[:, :3, 3] - gt[:, :3, 3]).max() < 1e-9
+    assert np.abs(est.world_T_imu[:, :3, :3] - gt[:, :3, :3]).max() < 1e-9
+    assert np.abs(est.landmarks - data.gt_landmarks[est.landmark_ids]).max() < 1e-9
+    s = est.stats
+    assert s["observations_used"] == data.observations.count - s["landmarks_initialised"] - s["landmarks_reinitialised"]
+    assert s["numerical_failures"] == 0
+
+
+def frame(k, ids, pixels, u=np.zeros(6), tau=0.1):
+    return Frame(k, 0.1 * k, tau if k else 0.0, np.asarray(u, float), np.asarray(ids), np.asarray(pixels, float))
+
+
+def test_invalid_first_sightings_never_enter_the_state():
+    """Negative disparity (a point behind the camera), zero disparity: not initialised, retried later."""
+    z = camera.project_camera(np.array([[1.0, 0.5, 10.0], [-2.0, 0.3, 15.0], [0.5, -0.2, 8.0]]))
+    behind, zero = z[0].copy(), z[1].copy()
+    behind[2] = behind[0] + 20.0  # uR right of uL
+    zero[2] = zero[0]
+    ekf = EKF(camera, np.eye(4), NoiseModel(), EKFConfig())
+    ekf.process(frame(0, [0, 1, 2], [behind, zero, z[2]]))
+    assert ekf.result().landmark_ids.tolist() == [2]
+    assert len(ekf.P) == 6 + 3
+    ekf.process(frame(1, [0, 1, 2], [z[0], zero, z[2]]))  # landmark 0 now valid: initialised
+    est = ekf.result()
+    assert est.landmark_ids.tolist() == [0, 2]
+    assert est.per_frame["state_dim"].tolist() == [9, 12]
+    assert est.stats["gated_disparity_depth"] == 3
+    assert est.stats["landmarks_initialised"] == 2
+
+
+def test_landmark_predicted_behind_the_camera_is_not_used():
+    q = np.array([[0.0, 0.0, 6.0], [3.0, 0.0, 30.0]])
+    z = camera.project_camera(q)
+    ekf = EKF(camera, np.eye(4), NoiseModel(), EKFConfig(chi2_probability=None))
+    ekf.process(frame(0, [0, 1], z))
+    ekf.process(frame(1, [0, 1], z, u=[100.0, 0, 0, 0, 0, 0]))  # 10 m forward: landmark 0 is behind
+    est = ekf.result()
+    assert est.stats["behind_camera"] == 1
+    assert est.stats["observations_used"] == 1  # landmark 1 only
+    assert est.per_frame["nis_dof"].tolist() == [0, 4]
+    assert np.all(np.isfinite(ekf.P)) and np.linalg.eigvalsh(ekf.P).min() > 0
+
+
+def test_retired_landmark_seen_again_is_reinitialised():
+    z = camera.project_camera(np.array([[1.0, 0.5, 10.0], [-1.0, 0.2, 12.0]]))
+    ekf = EKF(camera, np.eye(4), NoiseModel(), EKFConfig(retire_after=2))
+    ekf.process(frame(0, [0, 1], z))
+    for k in (1, 2, 3):
+        ekf.process(frame(k, [1], z[1:]))
+    assert len(ekf.P) == 6 + 3  # landmark 0 marginalised
+    ekf.process(frame(4, [0, 1], z))
+    est = ekf.result()
+    assert est.stats["landmarks_retired"] == 1 and est.stats["landmarks_reinitialised"] == 1
+    assert est.stats["landmarks_initialised"] == 2
+    assert est.landmark_ids.tolist() == [0, 1] and len(ekf.P) == 6 + 6
+
+
+def test_numerical_failure_skips_the_update_without_nan(small_drive):
+    """Zero noise everywhere makes every innovation covariance singular: each update is skipped and counted."""
+    data = small_drive.select(max_frames=8)
+    est = run(data, NoiseModel(process_noise=(0.0,) * 6, pixel_sigma=0.0, prior_sigma=(0.0,) * 6))
+    assert est.stats["numerical_failures"] == data.num_frames - 1
+    assert est.stats["observations_used"] == 0
+    assert np.all(np.isfinite(est.world_T_imu)) and np.all(np.isfinite(est.landmarks))
+
+
+def test_modes(small_drive):
+    dr = DeadReckoning(small_drive.initial_world_T_imu)
+    for f in frames(small_drive):
+        dr.process(f)
+    dead = dr.result()
+    est = run(small_drive, mode="deadreckon")
+    assert np.allclose(est.world_T_imu, dead.world_T_imu, atol=1e-12) and np.allclose(est.pose_cov, dead.pose_cov)
+    assert len(est.landmark_ids) == 0 and est.stats["observations"] == 0
+
+    mapping = run(small_drive, mode="mapping")
+    assert np.allclose(mapping.world_T_imu, dead.world_T_imu, atol=1e-12)
+    assert len(mapping.landmark_ids) > 100 and mapping.per_frame["state_dim"].max() == 6
+    assert np.linalg.eigvalsh(mapping.landmark_cov).min() > 0
+    err = np.linalg.norm(mapping.landmarks - small_drive.gt_landmarks[mapping.landmark_ids], axis=1)
+    assert np.median(err) < 1.0
+
+    slam = run(small_drive)
+    assert ate(slam, small_drive) < 0.5 * ate(dead, small_drive)
+    assert np.linalg.eigvalsh(slam.pose_cov).min() > 0 and np.linalg.eigvalsh(slam.landmark_cov).min() > 0
+    anis = slam.per_frame["nis"].sum() / slam.per_frame["nis_dof"].sum()
+    assert 0.8 < anis < 1.25  # consistent with the synthetic noise
+    s = slam.stats
+    assert all(isinstance(v, int) for v in s.values())
+    assert s["observations"] == (s["observations_used"] + s["gated_disparity_depth"] + s["gated_chi2"]
+                                 + s["behind_camera"] + s["landmarks_initialised"] + s["landmarks_reinitialised"])
+    assert len(slam.landmark_ids) == s["landmarks_initialised"]
+    assert slam.pose_cov.shape == (small_drive.num_frames, 6, 6)
+    assert all(len(v) == small_drive.num_frames for v in slam.per_frame.values())
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_slam_with_outliers_beats_dead_reckoning(seed):
+    data = synthetic.generate(synthetic.preset("small", seed=seed, frames=200, outlier_fraction=0.03))
+    slam = run(data)
+    dead = run(data, mode="deadreckon")
+    assert slam.stats["gated_chi2"] > 0.01 * data.observations.count
+    assert ate(slam, data) < 0.5 * ate(dead, data)
+    assert np.all(np.isfinite(slam.world_T_imu)) and slam.stats["numerical_failures"] == 0
+
+
+def test_landmark_initial_covariance():
+    """Triangulation: ``G R G^T + Hx Sigma Hx^T`` and cross-covariance ``Hx Sigma``; constant: ``var I``, uncorrelated."""
+    z = camera.project_camera(np.array([[1.0, 0.5, 10.0], [-1.0, 0.2, 12.0]]))
+    noise = NoiseModel()
+    tri = EKF(camera, np.eye(4), noise, EKFConfig())
+    tri.process(frame(0, [0, 1], z))
+    _, pixel_cov, Hx = camera.triangulate(np.eye(4), z, noise.pixel_sigma**2)
+    Sigma = noise.prior_covariance
+    assert np.allclose(tri.P[6:9, :6], Hx[0] @ Sigma, rtol=1e-12, atol=1e-15)
+    assert np.allclose(tri.P[6:9, 6:9], pixel_cov[0] + Hx[0] @ Sigma @ Hx[0].T, rtol=1e-12)
+    assert np.allclose(tri.P[6:9, 9:12], Hx[0] @ Sigma @ Hx[1].T, rtol=1e-12, atol=1e-15)
+
+    const = EKF(camera, np.eye(4), noise, EKFConfig(landmark_init="constant", landmark_init_var=5e-3))
+    const.process(frame(0, [0, 1], z))
+    assert np.array_equal(const.P[6:, 6:], 5e-3 * np.eye(6)) and not const.P[6:, :6].any()
+    with pytest.raises(ValueError):
+        EKFConfig(landmark_init="prior")
