@@ -1,0 +1,133 @@
+"""Factor construction shared by the iSAM2 smoother and the batch reference solve.
+
+Keys: ``X(k)`` is the Pose3 ``world_T_imu`` of frame ``k``; ``L(id)`` is the Point3 of landmark ``id``
+(the dataset's feature index, the same ids as the EKF).
+
+Noise models are the EKF's, converted once:
+
+- prior on ``X(0)``: ``noise.prior_covariance`` (ours, ``[dp; dtheta]``) reordered by
+  :func:`core.se3.covariance_to_gtsam` into GTSAM's ``[dtheta; dp]``;
+- ``BetweenFactorPose3(X(k-1), X(k), Exp(tau u))`` with ``W(tau) = tau diag(process_noise)`` reordered
+  the same way. GTSAM's Pose3 retract is right-multiplicative (``T exp(xi)``), like the EKF's
+  perturbation ``T = mu exp(dxi^)``, so the reordering is the whole conversion;
+- stereo: the EKF treats ``[uL, vL, uR, vR]`` as iid with sigma ``s``. GTSAM measures ``(uL, uR, v)``;
+  with ``v = (vL + vR) / 2`` the information-equivalent model is sigmas ``(s, s, s / sqrt(2))``
+  (vL and vR have identical Jacobians at a rectified prediction).
+"""
+
+from __future__ import annotations
+
+import re
+
+import gtsam
+import numpy as np
+
+from core import se3
+from core.camera import StereoCamera
+from core.estimation import NoiseModel
+
+_POSE_CHR, _LANDMARK_CHR = "x", "l"
+_MIN_TAU = 1e-6  # s; a zero time step would make W singular
+
+
+def X(k: int) -> int:
+    return gtsam.symbol(_POSE_CHR, int(k))
+
+
+def L(landmark_id: int) -> int:
+    return gtsam.symbol(_LANDMARK_CHR, int(landmark_id))
+
+
+def key_kind(key: int) -> tuple[str, int]:
+    """``("x", k)`` or ``("l", id)`` for a key of this graph."""
+    s = gtsam.Symbol(key)
+    return chr(s.chr()), int(s.index())
+
+
+_KEY_IN_MESSAGE = re.compile(r"Symbol:\s*([a-zA-Z])(\d+)")
+
+
+def key_from_error(message: str) -> int | None:
+    """The key GTSAM names in an exception ("... near variable 7782220156096217093 (Symbol: l42)")."""
+    m = _KEY_IN_MESSAGE.search(message)
+    if m:
+        return gtsam.symbol(m.group(1), int(m.group(2)))
+    m = re.search(r"variable\s*(\d+)", message)
+    return int(m.group(1)) if m else None
+
+
+def pose3(T: np.ndarray) -> gtsam.Pose3:
+    return gtsam.Pose3(np.asarray(T, dtype=float))
+
+
+def gaussian(cov: np.ndarray) -> gtsam.noiseModel.Base:
+    """A GTSAM Gaussian for ``cov`` (already in GTSAM order); diagonal when it is diagonal."""
+    cov = np.asarray(cov, dtype=float)
+    if np.count_nonzero(cov - np.diag(np.diag(cov))) == 0:
+        return gtsam.noiseModel.Diagonal.Variances(np.diag(cov).copy())
+    return gtsam.noiseModel.Gaussian.Covariance(cov)
+
+
+def calibration(camera: StereoCamera) -> gtsam.Cal3_S2Stereo:
+    return gtsam.Cal3_S2Stereo(camera.fsu, camera.fsv, 0.0, camera.cu, camera.cv, camera.baseline)
+
+
+def stereo_noise(pixel_sigma: float, huber_k: float | None) -> gtsam.noiseModel.Base:
+    """Sigmas ``(s, s, s/sqrt(2))`` on ``(uL, uR, v)``; Huber on the whitened residual when ``huber_k``."""
+    s = float(pixel_sigma)
+    base = gtsam.noiseModel.Diagonal.Sigmas(np.array([s, s, s / np.sqrt(2.0)]))
+    if huber_k is None:
+        return base
+    return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(float(huber_k)), base)
+
+
+def stereo_point(z: np.ndarray) -> gtsam.StereoPoint2:
+    """``[uL, vL, uR, vR] -> StereoPoint2(uL, uR, v)`` with ``v = (vL + vR) / 2``."""
+    return gtsam.StereoPoint2(float(z[0]), float(z[2]), 0.5 * float(z[1] + z[3]))
+
+
+def prior_factor(world_T_imu0: np.ndarray, noise: NoiseModel) -> gtsam.NonlinearFactor:
+    return gtsam.PriorFactorPose3(X(0), pose3(world_T_imu0), gaussian(se3.covariance_to_gtsam(noise.prior_covariance)))
+
+
+def motion_step(u: np.ndarray, tau: float) -> np.ndarray:
+    """The measured increment ``Exp(tau u)`` (4x4), as in the EKF prediction."""
+    return se3.exp(float(tau) * np.asarray(u, dtype=float))
+
+
+def between_factor(k: int, u: np.ndarray, tau: float, noise: NoiseModel) -> gtsam.NonlinearFactor:
+    """``X(k-1) -> X(k)``: measurement ``Exp(tau u)``, covariance the EKF's ``W(tau)`` in GTSAM order."""
+    W = noise.W(max(float(tau), _MIN_TAU))
+    return gtsam.BetweenFactorPose3(X(k - 1), X(k), pose3(motion_step(u, tau)), gaussian(se3.covariance_to_gtsam(W)))
+
+
+class StereoFactory:
+    """Builds ``GenericStereoFactor3D`` for one camera with one shared noise model."""
+
+    def __init__(self, camera: StereoCamera, pixel_sigma: float, huber_k: float | None):
+        self.K = calibration(camera)
+        self.body_P_sensor = pose3(camera.imu_T_cam)
+        self.model = stereo_noise(pixel_sigma, huber_k)
+
+    def __call__(self, k: int, landmark_id: int, z: np.ndarray) -> gtsam.GenericStereoFactor3D:
+        return gtsam.GenericStereoFactor3D(stereo_point(z), self.model, X(k), L(landmark_id), self.K, self.body_P_sensor)
+
+
+def solve_batch(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, method: str = "lm",
+                max_iterations: int = 100, relative_error_tol: float = 1e-10,
+                absolute_error_tol: float = 1e-10) -> gtsam.Values:
+    """Levenberg-Marquardt with diagonal damping (plain LM stalls with Huber factors) or Dogleg."""
+    if method == "lm":
+        params = gtsam.LevenbergMarquardtParams()
+        params.setDiagonalDamping(True)
+        params.setMaxIterations(max_iterations)
+        params.setRelativeErrorTol(relative_error_tol)
+        params.setAbsoluteErrorTol(absolute_error_tol)
+        return gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize()
+    if method == "dogleg":
+        params = gtsam.DoglegParams()
+        params.setMaxIterations(max_iterations)
+        params.setRelativeErrorTol(relative_error_tol)
+        params.setAbsoluteErrorTol(absolute_error_tol)
+        return gtsam.DoglegOptimizer(graph, initial, params).optimize()
+    raise ValueError(f"unknown batch method {method!r} (expected 'lm' or 'dogleg')")

@@ -1,0 +1,236 @@
+"""The GTSAM backend: conventions at the GTSAM boundary, exactness, recovery, robustness."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from core import se3
+from core.datasets import synthetic
+from core.estimation import Frame, NoiseModel, frames
+from filters.prediction import DeadReckoning, motion
+from smoothers import graph as G
+from smoothers.isam2 import BatchSmoother, ISAM2Config, ISAM2Smoother
+
+RNG = np.random.default_rng(7)
+
+
+def _run(smoother, dataset):
+    for frame in frames(dataset):
+        smoother.process(frame)
+    return smoother
+
+
+def _ate(poses, truth):
+    return float(np.sqrt(np.mean(np.sum((poses[:, :3, 3] - truth[:, :3, 3]) ** 2, axis=1))))
+
+
+@pytest.fixture(scope="module")
+def tiny_drive():
+    """40 frames of the small drive: a graph small enough for repeated batch solves."""
+    return synthetic.generate(synthetic.preset("small", frames=40), name="tiny")
+
+
+# --- conventions -------------------------------------------------------------------------------
+
+def test_tangent_order_round_trips_and_matches_pose3_retract():
+    for _ in range(20):
+        xi = RNG.normal(scale=[1, 1, 1, 0.5, 0.5, 0.5])
+        g = se3.to_gtsam_tangent(xi)
+        np.testing.assert_array_equal(se3.from_gtsam_tangent(g), xi)
+        np.testing.assert_array_equal(g[:3], xi[3:])  # GTSAM: rotation first
+        T = se3.exp(RNG.normal(size=6))
+        # GTSAM's Pose3 retract / Expmap is the right perturbation of the EKF: T exp(xi^).
+        np.testing.assert_allclose(G.pose3(T).retract(g).matrix(), T @ se3.exp(xi), atol=1e-10)
+        np.testing.assert_allclose(gtsam.Pose3.Expmap(g).matrix(), se3.exp(xi), atol=1e-10)
+        np.testing.assert_allclose(se3.from_gtsam_tangent(gtsam.Pose3.Logmap(G.pose3(se3.exp(xi)))), xi, atol=1e-9)
+    A = RNG.normal(size=(6, 6))
+    P = A @ A.T
+    Pg = se3.covariance_to_gtsam(P)
+    np.testing.assert_array_equal(se3.covariance_from_gtsam(Pg), P)
+    np.testing.assert_array_equal(Pg[:3, :3], P[3:, 3:])
+
+
+def test_between_covariance_is_the_ekf_process_noise():
+    """The marginal of X(k) on a prior + between chain equals the EKF's A P A^T + W, converted back."""
+    noise = NoiseModel(process_noise=(4e-3, 1e-3, 2e-3, 1e-5, 3e-6, 2e-5), prior_sigma=(0.1, 0.2, 0.05, 0.01, 0.02, 0.03))
+    T0 = se3.exp(RNG.normal(size=6))
+    us = [np.array([8.0, 0.1, -0.2, 0.02, -0.01, 0.3]), np.array([6.0, 0.0, 0.1, -0.03, 0.02, -0.2])]
+    taus = [0.1, 0.25]
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    graph.add(G.prior_factor(T0, noise))
+    values.insert(G.X(0), G.pose3(T0))
+    mu, P = T0, noise.prior_covariance
+    for k, (u, tau) in enumerate(zip(us, taus), start=1):
+        graph.add(G.between_factor(k, u, tau, noise))
+        mu, A = motion(mu, u, tau)
+        P = A @ P @ A.T + noise.W(tau)
+        values.insert(G.X(k), G.pose3(mu))
+    marginals = gtsam.Marginals(graph, values)
+    P_gtsam = se3.covariance_from_gtsam(marginals.marginalCovariance(G.X(2)))
+    np.testing.assert_allclose(P_gtsam, P, rtol=1e-9, atol=1e-14)
+    # And the per-step noise model itself is W in GTSAM order.
+    factor = G.between_factor(1, us[0], taus[0], noise)
+    sigmas = factor.noiseModel().sigmas()
+    np.testing.assert_allclose(sigmas, np.sqrt(np.diag(se3.covariance_to_gtsam(noise.W(taus[0])))), rtol=1e-12)
+
+
+def test_stereo_factor_uses_the_ekf_measurement_model(tiny_drive):
+    """Zero residual at the truth (extrinsic, calibration, pixel order) and sigmas (s, s, s/sqrt 2)."""
+    d = tiny_drive
+    factory = G.StereoFactory(d.camera, 2.0, huber_k=None)
+    np.testing.assert_allclose(factory.model.sigmas(), [2.0, 2.0, 2.0 / np.sqrt(2.0)])
+    values = gtsam.Values()
+    values.insert(G.X(5), G.pose3(d.gt_world_T_imu[5]))
+    ids, _ = d.observations.frame(5)
+    for lid in ids[:10]:
+        m = d.gt_landmarks[lid]
+        z = d.camera.project(d.gt_world_T_imu[5], m)
+        values.insert(G.L(lid), m)
+        np.testing.assert_allclose(factory(5, lid, z).unwhitenedError(values), 0.0, atol=1e-5)
+        z_off = z + np.array([1.0, 0.0, 0.0, 0.0])
+        np.testing.assert_allclose(factory(5, lid, z_off).unwhitenedError(values), [-1.0, 0.0, 0.0], atol=1e-5)
+    robust = G.StereoFactory(d.camera, 1.0, huber_k=2.8).model
+    assert isinstance(robust, gtsam.noiseModel.Robust)
+    assert not isinstance(factory.model, gtsam.noiseModel.Robust)
+
+
+# --- exactness ---------------------------------------------------------------------------------
+
+def test_noise_free_drive_gives_the_truth(noise_free_drive):
+    d = noise_free_drive
+    noise = NoiseModel(pixel_sigma=1e-3, process_noise=(1e-8,) * 6, prior_sigma=(1e-6,) * 6)
+    est = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, noise, ISAM2Config()), d).result()
+    for poses in (est.world_T_imu, est.smoothed_world_T_imu):
+        assert np.max(np.linalg.norm(poses[:, :3, 3] - d.gt_world_T_imu[:, :3, 3], axis=1)) < 1e-4
+        assert np.max(se3.rotation_angle(np.swapaxes(poses[:, :3, :3], 1, 2) @ d.gt_world_T_imu[:, :3, :3])) < 1e-6
+    assert est.landmark_ids.size == np.unique(d.observations.landmark_ids).size
+    np.testing.assert_allclose(est.landmarks, d.gt_landmarks[est.landmark_ids], atol=1e-3)
+    assert est.stats["recoveries"] == 0 and est.stats["gated_reprojection"] == 0
+
+
+def _converged_config():
+    # Relinearise everything on every update, and iterate at the end: iSAM2 then reaches the batch optimum.
+    return ISAM2Config(relinearize_threshold=0.0, relinearize_skip=1, final_updates=10)
+
+
+def test_isam2_equals_the_batch_solve_on_the_same_graph(tiny_drive):
+    d = tiny_drive
+    sm = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), _converged_config()), d)
+    est = sm.result()
+    batch = G.solve_batch(sm.graph(), sm.values(), "lm")
+    poses = np.array([batch.atPose3(G.X(k)).matrix() for k in range(d.num_frames)])
+    np.testing.assert_allclose(est.smoothed_world_T_imu, poses, atol=1e-6)
+    points = np.array([batch.atPoint3(G.L(i)) for i in est.landmark_ids])
+    np.testing.assert_allclose(est.landmarks, points, atol=1e-6)
+    # Dogleg reaches the same optimum.
+    dogleg = G.solve_batch(sm.graph(), sm.values(), "dogleg")
+    np.testing.assert_allclose(np.array([dogleg.atPose3(G.X(k)).matrix() for k in range(d.num_frames)]), poses, atol=1e-6)
+
+
+def test_batch_smoother_matches_isam2(tiny_drive):
+    """The batch reference, fed the same frames, builds the same graph and finds the same optimum."""
+    d = tiny_drive
+    cfg = _converged_config()
+    isam = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), cfg), d).result()
+    batch = _run(BatchSmoother(d.camera, d.initial_world_T_imu, NoiseModel(), cfg), d).result(marginal_ids=[0])
+    assert batch.stats["factors_added"] == isam.stats["factors_added"]
+    np.testing.assert_array_equal(batch.landmark_ids, isam.landmark_ids)
+    np.testing.assert_allclose(batch.smoothed_world_T_imu, isam.smoothed_world_T_imu, atol=1e-6)
+    assert batch.stats["final_error"] < batch.stats["initial_error"]
+    assert np.all(np.isfinite(batch.landmark_cov[0])) and np.all(np.isnan(batch.landmark_cov[1:]))
+
+
+def test_marginal_covariance_equals_gtsam_marginals(tiny_drive):
+    d = tiny_drive
+    sm = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config()), d)
+    asked = [0, 3, 17]
+    est = sm.result(marginal_ids=asked)
+    marginals = gtsam.Marginals(sm.graph(), sm.isam.getLinearizationPoint())
+    for lid in asked:
+        j = int(np.flatnonzero(est.landmark_ids == lid)[0])
+        np.testing.assert_allclose(est.landmark_cov[j], marginals.marginalCovariance(G.L(lid)), rtol=1e-6, atol=1e-12)
+        assert np.all(np.linalg.eigvalsh(est.landmark_cov[j]) > 0)
+    others = ~np.isin(est.landmark_ids, asked)
+    assert np.all(np.isnan(est.landmark_cov[others]))
+
+
+# --- never abort -------------------------------------------------------------------------------
+
+def test_landmark_seen_behind_the_camera_is_gated_and_counted():
+    """An observation of a landmark that the estimate puts behind the camera adds no factor."""
+    camera = synthetic.kitti_camera()
+    T0 = np.eye(4)
+    m_cam = np.array([[0.5, 0.2, 5.0], [-1.0, 0.1, 20.0]])  # 5 m and 20 m ahead of the left camera
+    z0 = camera.project_camera(m_cam)
+    u = np.array([80.0, 0, 0, 0, 0, 0])  # 8 m forward in 0.1 s: the first landmark is then behind
+    sm = ISAM2Smoother(camera, T0, NoiseModel(), ISAM2Config())
+    sm.process(Frame(0, 0.0, 0.0, np.zeros(6), np.array([0, 1]), z0))
+    z1 = camera.project(T0 @ se3.exp(0.1 * u), se3.transform_points(T0 @ camera.imu_T_cam, m_cam))
+    z1[0] = z0[0]  # a crafted sighting of landmark 0: plausible pixels, but it is behind the camera now
+    sm.process(Frame(1, 0.1, 0.1, u, np.array([0, 1]), z1))
+    for k in range(2, 4):
+        sm.process(Frame(k, 0.1 * k, 0.1, u, np.zeros(0, dtype=np.int64), np.zeros((0, 4))))
+    est = sm.result()
+    assert est.world_T_imu.shape == (4, 4, 4)
+    assert est.stats["behind_camera"] == 1
+    assert est.stats["factors_added"] == 3  # two first sightings, landmark 1 again
+    np.testing.assert_allclose(est.smoothed_world_T_imu[1][:3, 3], [8.0, 0, 0], atol=1e-6)
+
+
+class _BehindAtInitialisation(ISAM2Smoother):
+    """Puts the first new landmark of every frame behind the camera (mirrors its triangulation)."""
+
+    def _initial_landmarks(self, world_T_imu, z):
+        m = super()._initial_landmarks(world_T_imu, z)
+        q = self.camera.world_to_camera(world_T_imu, m)
+        q[0] *= -1.0
+        return se3.transform_points(world_T_imu @ self.camera.imu_T_cam, q)
+
+
+def test_landmark_behind_the_camera_after_initialisation_is_recovered(tiny_drive):
+    """GTSAM raises (indeterminate system: the factor has a zero Jacobian behind the camera); the run
+    goes on with the landmark dropped and a fresh ISAM2 built from the accumulated graph."""
+    d = tiny_drive
+    sm = _run(_BehindAtInitialisation(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config()), d)
+    est = sm.result()
+    frames_with_new = int(np.count_nonzero(np.asarray(est.per_frame["new_landmarks"]) > 0))
+    assert est.world_T_imu.shape[0] == d.num_frames
+    assert est.stats["recoveries"] == frames_with_new > 0
+    assert est.stats["dropped_landmarks"] == frames_with_new
+    assert est.stats["landmarks"] == est.stats["landmarks_added"] - frames_with_new
+    assert est.stats["ignored_dropped_landmark"] > 0  # later sightings of the dropped landmarks
+    # The rest of the map still constrains the trajectory.
+    clean = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config()), d).result()
+    dead = _run(DeadReckoning(d.initial_world_T_imu, NoiseModel()), d).result()
+    assert _ate(est.smoothed_world_T_imu, d.gt_world_T_imu) < _ate(dead.world_T_imu, d.gt_world_T_imu)
+    assert np.all(np.isfinite(est.landmarks)) and np.all(np.isfinite(clean.landmarks))
+
+
+# --- robustness and memory ---------------------------------------------------------------------
+
+def test_three_percent_outliers_still_beat_dead_reckoning():
+    d = synthetic.generate(synthetic.preset("small", outlier_fraction=0.03), name="outliers")
+    est = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config()), d).result()
+    dead = _run(DeadReckoning(d.initial_world_T_imu, NoiseModel()), d).result()
+    ate_dr = _ate(dead.world_T_imu, d.gt_world_T_imu)
+    assert _ate(est.smoothed_world_T_imu, d.gt_world_T_imu) < ate_dr
+    assert _ate(est.world_T_imu, d.gt_world_T_imu) < ate_dr
+    assert est.stats["gated_reprojection"] > 0  # the gate sees the outliers
+
+
+def test_fixed_lag_bounds_the_graph(small_drive):
+    d = small_drive
+    lag = ISAM2Config(fixed_lag=20, marginalize_every=5)
+    est = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), lag), d).result(marginal_ids=[0])
+    full = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config()), d).result()
+    live = np.asarray(est.per_frame["live_factors"])
+    assert est.stats["marginalizations"] > 0 and est.stats["marginalized_poses"] >= d.num_frames - 20 - 5
+    assert live[-1] < 0.5 * np.asarray(full.per_frame["live_factors"])[-1]
+    assert np.all(np.isnan(est.landmark_cov[est.landmark_ids == 0]))  # marginalised: no covariance
+    dead = _run(DeadReckoning(d.initial_world_T_imu, NoiseModel()), d).result()
+    ate_dr = _ate(dead.world_T_imu, d.gt_world_T_imu)
+    assert _ate(est.smoothed_world_T_imu, d.gt_world_T_imu) < ate_dr
+    assert est.smoothed_world_T_imu.shape == full.smoothed_world_T_imu.shape
+    assert est.landmark_ids.size == full.landmark_ids.size
