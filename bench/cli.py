@@ -19,7 +19,7 @@ def _selection(parser: argparse.ArgumentParser) -> None:
 
 def _config(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, default=None, metavar="FILE", help="TOML overrides ([noise], [ekf], [isam2])")
-    parser.add_argument("--preset", default="default", help="base configuration: default or course")
+    parser.add_argument("--preset", default="default", help="base configuration: default (tuned on synthetic data), real or course")
 
 
 def build_parser() -> argparse.ArgumentParser:

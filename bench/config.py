@@ -32,7 +32,10 @@ class RunConfig:
 
 STEP_S = 0.1  # the course data's 10 Hz: course values are per step, ours per second
 PRESETS = {
+    # Tuned on the synthetic drives: the generator's own noise densities.
     "default": RunConfig(),
+    # Real course files (0022, 0027, 03): chi-square rejections near 5%, NIS/dof 0.6-0.8.
+    "real": RunConfig(noise=NoiseModel(process_noise=(0.1, 0.05, 0.05, 1e-4, 1e-4, 1e-4), pixel_sigma=1.5)),
     # The course write-ups' values: landmark prior 5e-3 I, pose prior 1e-3 I, pixel variance 100,
     # process noise diag(0.1, 0.01, 0.01, 1e-5, 1e-5, 1e-4) per 0.1 s step.
     "course": RunConfig(

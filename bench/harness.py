@@ -25,22 +25,24 @@ from bench import files, metrics, plots, report, runner  # noqa: E402
 from core import datasets  # noqa: E402
 from core.datasets import Dataset  # noqa: E402
 
-DEFAULT_DATA = ("synthetic", "kitti00-vo")
+# The built-in default, with a feature stride each: kitti00-vo keeps ~1,300 landmarks in view, where
+# the EKF's joint covariance costs ~1 s per frame (113 s in all); every 3rd id keeps it to seconds.
+DEFAULT_DATA = {"synthetic": 1, "kitti00-vo": 3}
 BENCH_BACKENDS = ("deadreckon", "ekf", "isam2")
 D2_DOF = 6
 
 
-def _run_task(spec: str, backend: str, cfg, stride: int, max_frames) -> runner.RunResult:
+def _run_task(spec: str, backend: str, cfg, stride: int, max_frames: int | None) -> runner.RunResult:
     dataset = datasets.load(spec, feature_stride=stride, max_frames=max_frames)
     return runner.run(dataset, backend, cfg, mode="deadreckon" if backend == "deadreckon" else "slam")
 
 
-def run_all(specs, cfg, stride, max_frames, jobs) -> dict[str, dict[str, runner.RunResult]]:
-    """Each (dataset, backend) in its own spawned process, ``jobs`` at a time."""
+def run_all(strides: dict[str, int], cfg, max_frames, jobs) -> dict[str, dict[str, runner.RunResult]]:
+    """Each (dataset, backend) in its own spawned process, ``jobs`` at a time; ``strides``: spec -> feature stride."""
     ctx = multiprocessing.get_context("spawn")
-    results: dict[str, dict[str, runner.RunResult]] = {s: {} for s in specs}
+    results: dict[str, dict[str, runner.RunResult]] = {s: {} for s in strides}
     with futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, max_tasks_per_child=1) as pool:
-        todo = {pool.submit(_run_task, s, b, cfg, stride, max_frames): (s, b) for s in specs for b in BENCH_BACKENDS}
+        todo = {pool.submit(_run_task, s, b, cfg, k, max_frames): (s, b) for s, k in strides.items() for b in BENCH_BACKENDS}
         for fut in futures.as_completed(todo):
             spec, backend = todo[fut]
             results[spec][backend] = fut.result()
@@ -162,21 +164,25 @@ def default_out() -> Path:
 
 def main(args) -> int:
     cfg = config_mod.load(args.config, args.preset)
-    specs = list(args.data) or list(DEFAULT_DATA)
+    if args.data:
+        strides = {s: args.feature_stride for s in args.data}
+    else:
+        strides = {s: k if args.feature_stride == 1 else args.feature_stride for s, k in DEFAULT_DATA.items()}
     if args.jobs < 1:
         raise datasets.DatasetError(f"--jobs must be >= 1, got {args.jobs}")
-    loaded = {s: datasets.load(s, feature_stride=args.feature_stride, max_frames=args.max_frames) for s in specs}
+    loaded = {s: datasets.load(s, feature_stride=k, max_frames=args.max_frames) for s, k in strides.items()}
     names = [d.name for d in loaded.values()]
     if len(set(names)) != len(names):
         raise datasets.DatasetError(f"two datasets share a name ({', '.join(names)}): rename one")
-    results = run_all(specs, cfg, args.feature_stride, args.max_frames, args.jobs)
+    results = run_all(strides, cfg, args.max_frames, args.jobs)
     out = args.out or default_out()
-    summary = {"datasets": {}, "config": config_mod.as_dict(cfg), "machine": {"cpus": os.cpu_count()}}
+    summary = {"datasets": {}, "preset": args.preset, "config": config_mod.as_dict(cfg), "machine": {"cpus": os.cpu_count()}}
     figs = {}
     with files.StagedDir(out) as stage:
         for spec, dataset in loaded.items():
             res = results[spec]
             summary["datasets"][dataset.name], series = dataset_metrics(dataset, res)
+            summary["datasets"][dataset.name]["feature_stride"] = strides[spec]
             for backend, r in res.items():
                 runner.write(stage / dataset.name, dataset, r, cfg)
             figs[dataset.name] = figures(stage, dataset, res, series)

@@ -19,11 +19,13 @@ def trajectories_top_down(ax, poses: dict[str, np.ndarray], landmarks: dict[str,
     for name, T in poses.items():
         ax.plot(T[:, 0, 3], T[:, 1, 3], lw=1.6 if name in ("ground truth", "reference") else 1.2,
                 ls="--" if name in ("ground truth", "reference") else "-", color=COLOURS.get(name, None), label=name)
-    all_xy = np.concatenate([T[:, :2, 3] for T in poses.values()])
-    pad = 0.15 * max(np.ptp(all_xy[:, 0]), np.ptp(all_xy[:, 1]), 10.0)
-    ax.set_xlim(all_xy[:, 0].min() - pad, all_xy[:, 0].max() + pad)
-    ax.set_ylim(all_xy[:, 1].min() - pad, all_xy[:, 1].max() + pad)
-    ax.set_aspect("equal", adjustable="datalim")
+    # Frame the trajectories (far landmarks would shrink them to a dot), equal scale on both axes.
+    xy = np.concatenate([T[:, :2, 3] for T in poses.values()])
+    centre = (xy.min(0) + xy.max(0)) / 2
+    half = 0.6 * max(np.ptp(xy[:, 0]), np.ptp(xy[:, 1]), 10.0)
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
+    ax.set_aspect("equal", adjustable="box")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title("Trajectories (top-down) and landmarks")

@@ -1,0 +1,60 @@
+"""`vislam bench` end to end on a small drive: the DESIGN.md keys, figures, and metrics that match the files."""
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+from bench import files, metrics
+from bench.cli import main
+from core import datasets
+
+KEYS_BACKEND = {"runtime_s", "frame_ms", "peak_rss_mb", "ate_m", "rpe_m", "landmarks"}
+KEYS_COMPARISON = {"traj_rmse_m", "traj_max_m", "landmark_median_m", "landmark_within_3sigma", "d2_median"}
+
+
+@pytest.fixture(scope="module")
+def bench_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench") / "run"
+    assert main(["bench", "synthetic-small", "--max-frames", "80", "--out", str(out), "--jobs", "2"]) == 0
+    return out
+
+
+def test_metrics_json_has_the_contract_keys(bench_dir):
+    summary = json.loads((bench_dir / "metrics.json").read_text())
+    d = summary["datasets"]["synthetic-small"]
+    assert d["frames"] == 80 and d["landmarks"] > 0 and d["observations"] > 0 and d["duration_s"] > 0
+    assert set(d["backends"]) == {"deadreckon", "ekf", "isam2"}
+    for m in d["backends"].values():
+        assert KEYS_BACKEND <= set(m) and {"median", "p95", "max"} == set(m["frame_ms"])
+        assert m["ate_m"] is not None and m["peak_rss_mb"] > 0
+    assert KEYS_COMPARISON <= set(d["comparison"])
+    assert 0.0 <= d["comparison"]["landmark_within_3sigma"] <= 1.0
+
+
+def test_metrics_are_what_the_written_files_give(bench_dir):
+    summary = json.loads((bench_dir / "metrics.json").read_text())["datasets"]["synthetic-small"]
+    truth = datasets.load("synthetic-small", max_frames=80).gt_world_T_imu
+    poses = {}
+    for backend in ("deadreckon", "ekf", "isam2"):
+        t, poses[backend] = files.read_tum(bench_dir / "synthetic-small" / f"{backend}_trajectory.tum")
+        m = summary["backends"][backend]
+        assert np.isclose(metrics.ate(poses[backend], truth, "4dof"), m["ate_m"], rtol=1e-6, atol=1e-8)
+        assert np.isclose(metrics.ate(poses[backend], truth, "se3"), m["ate_se3_m"], rtol=1e-6, atol=1e-8)
+    diff = np.linalg.norm(poses["ekf"][:, :3, 3] - poses["isam2"][:, :3, 3], axis=1)
+    assert np.isclose(np.sqrt(np.mean(diff**2)), summary["comparison"]["traj_rmse_m"], rtol=1e-6, atol=1e-8)
+    ids, _ = files.read_landmarks(bench_dir / "synthetic-small" / "ekf_landmarks.csv")
+    assert len(ids) == summary["backends"]["ekf"]["landmarks"]
+
+
+def test_report_is_self_contained_with_every_figure(bench_dir):
+    html = (bench_dir / "report.html").read_text()
+    pngs = sorted(p.name for p in bench_dir.glob("*.png"))
+    assert len(pngs) == 6  # trajectories, error, envelope, runtime, landmarks, d2
+    assert html.count("data:image/png;base64,") == len(pngs)
+    assert not re.search(r"""(src|href)=['"](?!data:)""", html), "the HTML must not reference external files"
+    md = (bench_dir / "report.md").read_text()
+    assert all(name in md for name in pngs)
+    assert (bench_dir / "config.toml").is_file()
+    assert not any(p.name.startswith(".") for p in bench_dir.parent.iterdir()), "staging folder left behind"
