@@ -1,0 +1,97 @@
+"""Fault tolerance: each faulty drive runs to the end on both backends with bounded error, and is counted."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from bench import config, metrics, runner
+from core.datasets import Observations, synthetic
+
+CFG = config.load()
+
+
+def drive(**overrides):
+    return synthetic.generate(synthetic.preset("small", seed=4, **overrides), name="fault")
+
+
+def keep_rows(ds, mask, pixels=None, landmark_ids=None):
+    obs = ds.observations
+    frames = obs.frames_of_rows()
+    ids = obs.landmark_ids if landmark_ids is None else landmark_ids
+    px = obs.pixels if pixels is None else pixels
+    return replace(ds, observations=Observations.from_triplets(ds.num_frames, frames[mask], ids[mask], px[mask]))
+
+
+def no_features(ds):
+    """20 frames without a single observation."""
+    frames = ds.observations.frames_of_rows()
+    return keep_rows(ds, (frames < 40) | (frames >= 60))
+
+
+def time_gap(ds):
+    """1 s of frames missing: the next step integrates the velocity over 1.1 s."""
+    keep = np.r_[0:60, 70:ds.num_frames]
+    obs = ds.observations
+    frames = obs.frames_of_rows()
+    rows = np.isin(frames, keep)
+    new_index = np.full(ds.num_frames, -1)
+    new_index[keep] = np.arange(keep.size)
+    gapped = Observations.from_triplets(keep.size, new_index[frames[rows]], obs.landmark_ids[rows], obs.pixels[rows])
+    return replace(ds, timestamps=ds.timestamps[keep], velocities=ds.velocities[keep], observations=gapped,
+                   gt_world_T_imu=ds.gt_world_T_imu[keep])
+
+
+def bad_disparity(ds):
+    """2% of the observations with zero or negative disparity (uR >= uL)."""
+    px = ds.observations.pixels.copy()
+    rng = np.random.default_rng(0)
+    bad = rng.random(len(px)) < 0.02
+    px[bad, 2] = px[bad, 0] + rng.choice([0.0, 3.0], size=bad.sum())
+    return keep_rows(ds, np.ones(len(px), bool), pixels=px), int(bad.sum())
+
+
+def reused_id(ds):
+    """A landmark id that reappears after leaving view: landmarks first seen late take the ids of early ones."""
+    obs = ds.observations
+    frames = obs.frames_of_rows()
+    last = {i: frames[obs.landmark_ids == i].max() for i in np.unique(obs.landmark_ids)}
+    first = {i: frames[obs.landmark_ids == i].min() for i in np.unique(obs.landmark_ids)}
+    early = [i for i in last if last[i] < 40][:5]
+    late = [i for i in first if first[i] > last[early[-1]] + 20][:5]
+    ids = obs.landmark_ids.copy()
+    for old, new in zip(early, late):
+        ids[obs.landmark_ids == new] = old
+    return keep_rows(ds, np.ones(len(ids), bool), landmark_ids=ids), len(late)
+
+
+FAULTS = {
+    "3% outliers": lambda: (drive(outlier_fraction=0.03), None),
+    "20 frames without features": lambda: (no_features(drive()), None),
+    "1 s time gap": lambda: (time_gap(drive()), None),
+    "zero/negative disparity": lambda: bad_disparity(drive()),
+    "landmark id reappears": lambda: reused_id(drive()),
+    "very long tracks (slow drive)": lambda: (drive(speed_range=(0.3, 0.6), landmarks_per_m=20.0), None),
+}
+
+
+@pytest.mark.parametrize("fault", list(FAULTS))
+def test_backends_run_to_the_end_with_bounded_error(fault):
+    ds, injected = FAULTS[fault]()
+    dead = runner.run(ds, "deadreckon", CFG)
+    bound = max(2.0 * metrics.ate(dead.estimate.world_T_imu, ds.gt_world_T_imu, "none"), 0.5)
+    for backend in ("ekf", "isam2"):
+        result = runner.run(ds, backend, CFG)
+        est = result.estimate
+        assert result.frame_failures == 0, (fault, backend)
+        assert est.world_T_imu.shape == (ds.num_frames, 4, 4) and np.all(np.isfinite(est.world_T_imu))
+        err = metrics.ate(est.world_T_imu, ds.gt_world_T_imu, "none")
+        assert err < bound, f"{fault}: {backend} ATE {err:.3f} m exceeds {bound:.3f} m"
+        if fault == "zero/negative disparity":
+            assert est.stats["gated_disparity_depth"] >= injected, backend
+        if fault == "landmark id reappears" and backend == "ekf":
+            assert est.stats["landmarks_reinitialised"] >= injected
+    if fault == "very long tracks (slow drive)":
+        obs = ds.observations
+        lengths = np.bincount(obs.landmark_ids)
+        assert lengths.max() >= 0.8 * ds.num_frames  # a track over most of the drive
