@@ -12,6 +12,26 @@ landmark is never observed again, the trajectory and the active landmarks are th
 those of the joint EKF that keeps every landmark; a retired landmark keeps its estimate at retirement
 (the joint EKF would still move it through its correlation with the pose). A retired id that is seen
 again is re-initialised as a new landmark and counted.
+
+First-estimates Jacobians (``EKFConfig.fej``, SLAM only; Huang, Mourikis & Roumeliotis, "Observability-based
+rules for designing consistent EKF SLAM estimators", IJRR 2010). A global transform ``T -> G T``,
+``m -> G m`` (``G = exp(g^)``) leaves every measurement unchanged, so its direction in the state,
+``N = [Ad(mu^-1); [I, -m_j^] per landmark] g``, is unobservable: ``h(G T, G m) = h(T, m)`` gives
+``H_pose Ad(mu^-1) + H_m [I, -m^] = 0`` when H and N are evaluated at the same ``(mu, m)``. The standard
+filter evaluates H at means that move from frame to frame, so N leaves the nullspace of H and the filter
+gains information along it (overconfidence). With ``fej``:
+
+- ``H_pose``, ``H_m`` at the predicted pose (as always) and the landmark's *first estimate* (its mean at
+  initialisation); the residual stays ``z - h(mu, m)`` at the current mean.
+- after an update ``mu+ = mu exp(delta^)``, the pose rows of P are carried from the tangent at ``mu`` into
+  the tangent at ``mu+`` with ``Ad(exp(-delta^))``, the one linear map with ``Ad(exp(-delta^)) Ad(mu^-1) =
+  Ad(mu+^-1)`` (it equals the exact reset Jacobian ``J_r(delta)`` to first order; the standard filter uses
+  ``I``). As ``A = Ad(exp(tau u^)^-1)`` does not depend on the state, prediction then carries N exactly,
+  and the two together are Huang's ``Phi(x_{k+1|k}, x_{k|k-1}) = Ad(mu_{k+1|k}^-1 mu_{k|k-1})``.
+- landmarks are initialised after that reset, from ``mu+``: ``Hx Ad(mu+^-1) = [I, -m^]`` with ``m = mu+ s``,
+  the new rows of N at the first estimate ``m``.
+
+With ``landmark_init="constant"`` (``Hx = 0``) the landmark prior itself is information on G.
 """
 
 from __future__ import annotations
@@ -50,6 +70,9 @@ class EKFConfig:
     - ``min_predicted_depth``: m; an observation whose landmark is predicted at a smaller depth in the
       left camera (behind it, or so close that the Jacobian blows up) is never used (``behind_camera``).
     - ``joseph``: Joseph-form covariance update instead of ``P - K S K^T`` (both symmetrised).
+    - ``fej``: first-estimates Jacobians (module docstring), which keep the global transform unobservable;
+      SLAM mode only, ignored otherwise. It helps only when first estimates are good: on the synthetic
+      drives with landmarks to 60 m (1 px ~ 16% depth there) it raises the NEES; with a 15 m depth gate it lowers it.
     """
 
     mode: str = "slam"
@@ -59,6 +82,7 @@ class EKFConfig:
     retire_after: int | None = 3
     min_predicted_depth: float = 0.1
     joseph: bool = False
+    fej: bool = False
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -93,12 +117,14 @@ class EKF:
         self.camera, self.noise, self.config = camera, noise, config
         self._pixel_var = float(noise.pixel_sigma) ** 2
         self._gate = config.chi2_gate
+        self._fej = config.fej and config.mode == "slam"
         self.mu = np.asarray(world_T_imu0, dtype=float).copy()
         self.P = noise.prior_covariance
         self._active = np.zeros(0, dtype=np.int64)  # active landmark ids, in state order (SLAM)
         self._status = np.zeros(0, dtype=np.int8)  # by id: unseen / active / retired
         self._last_seen = np.zeros(0, dtype=np.int64)
         self._mean = np.zeros((0, 3))
+        self._first = np.zeros((0, 3))  # by id: the mean at initialisation (FEJ linearisation point)
         self._cov = np.zeros((0, 3, 3))  # mapping: the state; SLAM: retired landmarks only
         self._slot = np.zeros(0, dtype=np.int64)  # by id: index in _active
         self.stats = dict.fromkeys(STAT_KEYS, 0)
@@ -123,8 +149,7 @@ class EKF:
         """``Sigma <- F Sigma F^T + W`` with ``F = diag(A, I)``: only the pose rows and columns change."""
         self.mu, A = motion(self.mu, u, tau)
         P = self.P
-        P[:6] = A @ P[:6]
-        P[:, :6] = P[:, :6] @ A.T
+        upd.transform_pose(P, A)
         P[:6, :6] += self.noise.W(tau)
         P[:6, :6] = 0.5 * (P[:6, :6] + P[:6, :6].T)
 
@@ -153,7 +178,10 @@ class EKF:
         ids, z = ids[front], z[front]
         if not len(ids):
             return 0.0, 0
-        z_hat, H_pose, H_landmark = self.camera.jacobians(self.mu, self._mean[ids])
+        m = self._mean[ids]
+        z_hat, H_pose, H_landmark = self.camera.jacobians(self.mu, self._first[ids] if self._fej else m)
+        if self._fej:  # Jacobians at the first estimates, the residual at the current mean
+            z_hat = self.camera.project(self.mu, m)
         r = z - z_hat
         try:
             if self.config.mode == "slam":
@@ -176,6 +204,8 @@ class EKF:
             raise np.linalg.LinAlgError("non-finite EKF update")
         self.mu = self.mu @ se3.exp(dx[:6])
         self._mean[self._active] += dx[6:].reshape(-1, 3)
+        if self._fej:  # into the tangent at the new mean, nullspace-preserving (module docstring)
+            upd.transform_pose(P, se3.adjoint(se3.exp(-dx[:6])))
         self.P = P
         return self._count_used(keep, nis)
 
@@ -206,7 +236,7 @@ class EKF:
         else:
             self._cov[ids] = pixel_cov
         self._active = np.concatenate([self._active, ids])
-        self._mean[ids] = m
+        self._mean[ids] = self._first[ids] = m
         self._status[ids] = _ACTIVE
         self._last_seen[ids] = k
         self.stats["landmarks_reinitialised"] += int(np.count_nonzero(again))
@@ -243,6 +273,7 @@ class EKF:
         self._last_seen = np.concatenate([self._last_seen, np.zeros(extra, dtype=np.int64)])
         self._slot = np.concatenate([self._slot, np.zeros(extra, dtype=np.int64)])
         self._mean = np.concatenate([self._mean, np.zeros((extra, 3))])
+        self._first = np.concatenate([self._first, np.zeros((extra, 3))])
         self._cov = np.concatenate([self._cov, np.zeros((extra, 3, 3))])
 
     def result(self) -> Estimate:

@@ -45,6 +45,12 @@ def jacobian_product(X: np.ndarray, H_pose: np.ndarray, H_landmark: np.ndarray, 
     return pose_part + landmark_part.reshape(k * n, -1)
 
 
+def transform_pose(P: np.ndarray, A: np.ndarray) -> None:
+    """``P <- F P F^T`` in place with ``F = diag(A, I)``: only the pose rows and columns change."""
+    P[:6] = A @ P[:6]
+    P[:, :6] = P[:, :6] @ A.T
+
+
 def solve_lower(L: np.ndarray, B: np.ndarray) -> np.ndarray:
     """``L^-1 B`` for lower-triangular ``L`` by halves (numpy has no triangular solve; the blocks below
     the diagonal become one matrix product each, the small diagonal blocks use ``np.linalg.solve``)."""

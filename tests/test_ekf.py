@@ -366,3 +366,86 @@ def test_landmark_initial_covariance():
     assert np.array_equal(const.P[6:, 6:], 5e-3 * np.eye(6)) and not const.P[6:, :6].any()
     with pytest.raises(ValueError):
         EKFConfig(landmark_init="prior")
+
+
+# --- first-estimates Jacobians ------------------------------------------------------------------
+
+
+def nullspace_violations(data, fej: bool) -> np.ndarray:
+    """``max |H N| / (max |H_pose| max |N|)`` per update, ``N`` the unobservable global-transform directions
+    carried through the filter's own linear maps: ``N_0 = Ad(mu_0^-1)``, ``N <- diag(A, I) N`` at every pose
+    transform, ``N <- [N; Hx N_pose]`` at every augmentation (no retirement, so no rows are dropped)."""
+    ekf = EKF(data.camera, data.initial_world_T_imu, NoiseModel(), EKFConfig(fej=fej, retire_after=None))
+    N, out = [se3.adjoint(se3.inverse(data.initial_world_T_imu))], []
+    transform_pose, augment, joint_update = upd.transform_pose, upd.augment, upd.joint_update
+
+    def spy_transform(P, A):
+        N[0][:6] = A @ N[0][:6]
+        return transform_pose(P, A)
+
+    def spy_augment(P, Hx, pixel_cov):
+        N[0] = np.vstack([N[0], Hx.reshape(-1, 6) @ N[0][:6]])
+        return augment(P, Hx, pixel_cov)
+
+    def spy_update(P, H_pose, H_landmark, rows, *args):
+        HN = upd.jacobian_product(N[0], H_pose, H_landmark, rows)
+        out.append(np.abs(HN).max() / (np.abs(H_pose).max() * np.abs(N[0]).max()))
+        return joint_update(P, H_pose, H_landmark, rows, *args)
+
+    with mock.patch.multiple(upd, transform_pose=spy_transform, augment=spy_augment, joint_update=spy_update):
+        for f in frames(data):
+            ekf.process(f)
+    return np.array(out)
+
+
+def test_fej_keeps_the_global_transform_in_the_nullspace(small_drive):
+    """With FEJ the stacked Jacobians of every frame annihilate the propagated nullspace (Huang et al. 2010);
+    the standard EKF's do not, which is how it gains information on the unobservable global transform."""
+    data = small_drive.select(max_frames=12)
+    fej, standard = nullspace_violations(data, True), nullspace_violations(data, False)
+    assert len(fej) == len(standard) == data.num_frames - 1  # every frame after the first updates
+    assert fej.max() < 1e-12
+    assert standard[1:].min() > 1e-4  # frame 1 still linearises at the first estimates
+
+
+def test_fej_estimates_do_not_depend_on_the_prior_along_the_nullspace(small_drive):
+    """Adding ``c N_0 N_0^T`` to the prior leaves the FEJ estimates unchanged and adds ``c N N^T`` to the
+    posterior, ``N = [Ad(mu^-1); [I, -m_first^]]``: the data carry no information on the global transform.
+    The standard EKF's estimates move (it takes information from the data where there is none)."""
+    data = small_drive.select(max_frames=20)
+    N0 = se3.adjoint(se3.inverse(data.initial_world_T_imu))
+    c = 1e-4
+
+    def pair(fej):
+        base = EKF(data.camera, data.initial_world_T_imu, NoiseModel(), EKFConfig(fej=fej))
+        wide = EKF(data.camera, data.initial_world_T_imu, NoiseModel(), EKFConfig(fej=fej))
+        wide.P = wide.P + c * N0 @ N0.T
+        for f in frames(data):
+            base.process(f)
+            wide.process(f)
+        return base, wide
+
+    base, wide = pair(True)
+    assert np.abs(wide.mu - base.mu).max() < 1e-9 and np.abs(wide._mean - base._mean).max() < 1e-9
+    ids = base._active
+    N = np.vstack([se3.adjoint(se3.inverse(base.mu)), *se3.odot(base._first[ids])[:, :3]])
+    assert np.abs(wide.P - base.P - c * N @ N.T).max() < 1e-5 * c
+    base, wide = pair(False)
+    assert np.abs(wide.mu[:3, 3] - base.mu[:3, 3]).max() > 1e-4
+
+
+def test_fej_on_the_noise_free_drive_stays_on_the_truth(rigid_noise_free_drive):
+    data = rigid_noise_free_drive
+    noise = NoiseModel(process_noise=(1e-10,) * 6, pixel_sigma=1e-3, prior_sigma=(1e-9,) * 6)
+    fej, standard = run(data, noise, fej=True), run(data, noise)
+    assert np.abs(fej.world_T_imu - data.gt_world_T_imu).max() < 1e-9
+    assert np.abs(fej.landmarks - data.gt_landmarks[fej.landmark_ids]).max() < 1e-9
+    assert np.abs(fej.world_T_imu - standard.world_T_imu).max() < 1e-9
+    assert fej.stats == standard.stats
+
+
+def test_fej_applies_to_slam_only(small_drive):
+    data = small_drive.select(max_frames=30)
+    for mode in ("mapping", "deadreckon"):
+        a, b = run(data, mode=mode), run(data, mode=mode, fej=True)
+        assert np.array_equal(a.world_T_imu, b.world_T_imu) and np.array_equal(a.landmarks, b.landmarks)
