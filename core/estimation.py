@@ -47,7 +47,9 @@ class NoiseModel:
     (units m^2/s and rad^2/s). Pixel noise is iid on ``[uL, vL, uR, vR]``.
     """
 
-    process_noise: tuple[float, ...] = (9e-4, 1e-4, 1e-4, 2.5e-7, 2.5e-7, 2.5e-7)
+    # Tuned on the synthetic drives: 4x the generator's white-noise density squared, to absorb its
+    # velocity bias (which a white-noise model cannot represent).
+    process_noise: tuple[float, ...] = (3.6e-3, 4e-4, 4e-4, 1e-6, 1e-6, 1e-6)
     pixel_sigma: float = 1.0  # px
     prior_sigma: tuple[float, ...] = (1e-3, 1e-3, 1e-3, 1e-4, 1e-4, 1e-4)  # first pose, m and rad
     min_disparity: float = 0.5  # px; observations at or below are never used
