@@ -54,6 +54,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=1, metavar="N", help="datasets run in N parallel processes")
     _config(p)
     _selection(p)
+
+    p = sub.add_parser("consistency", help="Monte Carlo NEES of the EKF over seeds of the synthetic generator")
+    p.add_argument("data", nargs="?", default="synthetic", choices=["synthetic", "synthetic-small"],
+                   help="the generator's drive (default synthetic, 400 frames)")
+    p.add_argument("--runs", type=int, default=25, metavar="N")
+    p.add_argument("--jobs", type=int, default=1, metavar="J")
+    p.add_argument("--out", type=Path, default=Path("results/consistency"), metavar="DIR")
+    _config(p)
     return parser
 
 
@@ -126,7 +134,27 @@ def cmd_bench(args) -> int:
     return harness.main(args)
 
 
-COMMANDS = {"datasets": cmd_datasets, "synth": cmd_synth, "dump-config": cmd_dump_config, "run": cmd_run, "bench": cmd_bench}
+def cmd_consistency(args) -> int:
+    from bench import config, consistency
+    from bench.files import StagedDir
+
+    if args.runs < 2 or args.jobs < 1:
+        raise DatasetError("--runs must be >= 2 and --jobs >= 1")
+    cfg = config.load(args.config, args.preset)
+    frames = 120 if args.data == "synthetic-small" else None
+    mc = consistency.monte_carlo(cfg, args.runs, args.jobs, frames, consistency.VARIANTS)
+    with StagedDir(args.out) as stage:
+        consistency.write_report(stage, mc)
+    lo, hi = mc["bounds"]
+    for name, s in mc["summary"].items():
+        print(f"{name:10s} mean ANEES {s['anees_mean']:.2f} (95% bounds [{lo:.2f}, {hi:.2f}]), "
+              f"in bounds {100 * s['fraction_in_bounds']:.0f}% of the time")
+    print(f"report: {args.out / 'report.html'}")
+    return 0
+
+
+COMMANDS = {"datasets": cmd_datasets, "synth": cmd_synth, "dump-config": cmd_dump_config, "run": cmd_run, "bench": cmd_bench,
+            "consistency": cmd_consistency}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -98,7 +98,7 @@ def d2_over_time(ax, t: np.ndarray, d2: np.ndarray, lower: float, upper: float, 
 
 def anees(ax, t: np.ndarray, values: dict[str, np.ndarray], lower: float, upper: float, runs: int) -> None:
     for name, v in values.items():
-        ax.plot(t, v, lw=1, label=name)
+        ax.semilogy(t, v, lw=1, label=name)
     ax.axhline(lower, color="k", ls=":", label=f"95% bounds, N={runs}")
     ax.axhline(upper, color="k", ls=":")
     ax.axhline(6, color="tab:green", ls="--", lw=1)
