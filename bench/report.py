@@ -20,7 +20,7 @@ def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:
     overview, backends, comp = [], [], []
     for name, d in summary["datasets"].items():
         overview.append([name, d["release"], _f(d["frames"]), _f(d["landmarks"]), _f(d["observations"]),
-                         _f(d["duration_s"]), d["ground_truth"] or "none"])
+                         _f(d["duration_s"]), d["ground_truth"] or "none", _f(d.get("feature_stride", 1))])
         for b, m in d["backends"].items():
             backends.append([name, b, _f(m["ate_m"]), _f(m["ate_se3_m"]), _f(m["rpe_m"]), _f(m.get("nees_mean")),
                              _f(m["runtime_s"]), _f(m["frame_ms"]["median"]), _f(m["frame_ms"]["p95"]),
@@ -30,7 +30,8 @@ def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:
         comp.append([name, _f(c["traj_rmse_m"]), _f(c["traj_max_m"]), _f(c["d2_median"]), _f(c["d2_p95"]),
                      _f(c["landmark_median_m"]), _f(c["landmark_within_3sigma"]), _f(c["common_landmarks"])])
     return [
-        ("Datasets", ["dataset", "release", "frames", "landmarks", "observations", "duration [s]", "truth"], overview),
+        ("Datasets", ["dataset", "release", "frames", "landmarks", "observations", "duration [s]", "truth",
+                      "feature stride"], overview),
         ("Backends", ["dataset", "backend", "ATE 4-DoF [m]", "ATE SE(3) [m]", "RPE [m]", "NEES", "runtime [s]",
                       "median [ms]", "p95 [ms]", "max [ms]", "real-time ×", "peak RSS [MB]", "landmarks"], backends),
         ("EKF vs iSAM2 (online)", ["dataset", "traj RMSE [m]", "traj max [m]", "pose d² median", "pose d² p95",
@@ -48,8 +49,13 @@ NOTES = [
 ]
 
 
+def preamble(summary: dict) -> str:
+    return (f"Configuration preset '{summary.get('preset', 'default')}' (resolved values in config.toml), "
+            f"{summary['machine']['cpus']} CPUs.")
+
+
 def markdown(summary: dict, figures: dict[str, list[tuple[str, str]]]) -> str:
-    lines = ["# vislam bench report", ""]
+    lines = ["# vislam bench report", "", preamble(summary), ""]
     for title, header, rows in tables(summary):
         lines += [f"## {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
         lines += ["| " + " | ".join(r) + " |" for r in rows]
@@ -68,7 +74,8 @@ def _html(summary: dict, figures: dict[str, list[tuple[str, str]]], folder: Path
              "body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;color:#222}",
              "table{border-collapse:collapse;margin:1em 0;font-size:13px}td,th{border:1px solid #ccc;padding:3px 7px;text-align:right}",
              "th{background:#f3f3f3}td:first-child,td:nth-child(2){text-align:left}img{max-width:100%}figure{margin:1.5em 0}",
-             "figcaption{font-size:13px;color:#555}</style></head><body><h1>vislam bench report</h1>"]
+             "figcaption{font-size:13px;color:#555}</style></head><body><h1>vislam bench report</h1>",
+             f"<p>{esc(preamble(summary))}</p>"]
     for title, header, rows in tables(summary):
         parts.append(f"<h2>{esc(title)}</h2><table><tr>" + "".join(f"<th>{esc(h)}</th>" for h in header) + "</tr>")
         parts += ["<tr>" + "".join(f"<td>{esc(c)}</td>" for c in r) + "</tr>" for r in rows]
