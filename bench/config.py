@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import tomllib
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -46,13 +45,15 @@ PRESETS = {
 }
 
 
-def _coerce(name: str, value, annotation, current):
+def _coerce(name: str, value, current):
+    """``value`` from TOML checked against the type of the field's current value."""
     kind = type(current)
     if isinstance(current, tuple):
-        if not isinstance(value, list) or len(value) != len(current):
+        if (not isinstance(value, list) or len(value) != len(current)
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
             raise ConfigError(f"config '{name}' must be a list of {len(current)} numbers")
         return tuple(float(v) for v in value)
-    if current is None or kind is type(None):
+    if current is None:  # optional fields (e.g. fixed_lag) take what TOML gives
         return value
     if kind is bool:
         if not isinstance(value, bool):
@@ -61,17 +62,17 @@ def _coerce(name: str, value, annotation, current):
     if kind in (int, float):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"config '{name}' must be a number")
-        return kind(value) if kind is float or float(value).is_integer() else value
-    if kind is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"config '{name}' must be a string")
-        return value
+        if kind is int and not float(value).is_integer():
+            raise ConfigError(f"config '{name}' must be a whole number")
+        return kind(value)
+    if kind is str and not isinstance(value, str):
+        raise ConfigError(f"config '{name}' must be a string")
     return value
 
 
 def override(obj, values: dict, prefix: str = ""):
     """A copy of the dataclass ``obj`` with ``values`` (nested dicts for nested dataclasses) applied."""
-    fields = {f.name: f for f in dataclasses.fields(obj)}
+    fields = {f.name for f in dataclasses.fields(obj)}
     changes = {}
     for key, value in values.items():
         name = f"{prefix}{key}"
@@ -83,7 +84,7 @@ def override(obj, values: dict, prefix: str = ""):
                 raise ConfigError(f"config '{name}' must be a table")
             changes[key] = override(current, value, name + ".")
         else:
-            changes[key] = _coerce(name, value, fields[key].type, current)
+            changes[key] = _coerce(name, value, current)
     try:
         return dataclasses.replace(obj, **changes)
     except (TypeError, ValueError) as exc:

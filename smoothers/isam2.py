@@ -25,7 +25,6 @@ window. Their last estimates are kept for the smoothed outputs.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import gtsam

@@ -11,7 +11,7 @@ import pytest
 from bench import files
 from bench.cli import main
 from conftest import real_file
-from core import datasets, se3
+from core import datasets
 from test_datasets import course_arrays
 
 
@@ -114,3 +114,17 @@ def test_console_entry_point_has_no_traceback(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.strip().startswith("vislam: error:") and "Traceback" not in proc.stderr
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("toml, message", [
+    ("[noise]\nprocess_noise = [1, 2]\n", "list of 6 numbers"),
+    ("[noise]\nprocess_noise = ['a', 2, 3, 4, 5, 6]\n", "list of 6 numbers"),
+    ("[ekf]\nretire_after = 2.5\n", "whole number"),
+    ("[ekf]\nmode = 'fly'\n", "mode"),
+    ("[noise\n", "not valid TOML"),
+])
+def test_bad_config_is_one_line_exit_2(tmp_path, capsys, toml, message):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(toml)
+    code, _, err = run_cli(capsys, "dump-config", "--config", cfg)
+    assert code == 2 and message in err and err.count("\n") == 1

@@ -10,7 +10,7 @@ the per-second process noise the backends use (``W_k = tau_k Q``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
