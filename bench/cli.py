@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 from pathlib import Path
@@ -43,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run one backend and write its trajectory, landmarks and run summary")
     p.add_argument("data", metavar="DATA", help="a dataset file or a built-in name")
     p.add_argument("--backend", required=True, choices=["deadreckon", "ekf", "isam2", "batch"])
-    p.add_argument("--mode", default="slam", choices=["slam", "mapping", "deadreckon"], help="EKF mode")
+    p.add_argument("--mode", default="slam", choices=["slam", "mapping", "deadreckon"], help="EKF mode (sets ekf.mode)")
     p.add_argument("--out", type=Path, default=Path("results/run"), metavar="DIR")
     _config(p)
     _selection(p)
@@ -87,7 +88,7 @@ def cmd_datasets(args) -> int:
 
 def cmd_synth(args) -> int:
     from core.datasets import synthetic
-    from bench.files import StagedDir
+    from bench.files import staged_file
 
     if args.preset not in synthetic.PRESETS:
         raise DatasetError(f"unknown synthetic preset '{args.preset}' (presets: {', '.join(synthetic.PRESETS)})")
@@ -95,14 +96,16 @@ def cmd_synth(args) -> int:
     if args.frames is not None:
         overrides["frames"] = args.frames
     if args.outliers is not None:
-        if not 0.0 <= args.outliers < 1.0:
-            raise DatasetError(f"--outliers must be in [0, 1), got {args.outliers}")
         overrides["outlier_fraction"] = args.outliers
     if args.out.suffix != ".npz":
         raise DatasetError(f"output must end in .npz, got {args.out}")
-    dataset = synthetic.generate(synthetic.preset(args.preset, seed=args.seed, **overrides), name=args.out.stem)
-    with StagedDir(args.out.parent) as stage:
-        synthetic.save(dataset, stage / args.out.name)
+    try:
+        cfg = synthetic.preset(args.preset, seed=args.seed, **overrides)
+    except ValueError as exc:
+        raise DatasetError(str(exc)) from None
+    dataset = synthetic.generate(cfg, name=args.out.stem)
+    with staged_file(args.out) as tmp:
+        synthetic.save(dataset, tmp)
     stats = dataset.statistics()
     print(f"wrote {args.out}: {stats['frames']} frames, {stats['landmarks']} landmarks, {stats['observations']} observations")
     return 0
@@ -120,8 +123,9 @@ def cmd_run(args) -> int:
     from core import datasets
 
     cfg = config.load(args.config, args.preset)
+    cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, mode=args.mode))
     dataset = datasets.load(args.data, feature_stride=args.feature_stride, max_frames=args.max_frames)
-    result = runner.run(dataset, args.backend, cfg, mode=args.mode)
+    result = runner.run(dataset, args.backend, cfg)
     runner.write(args.out, dataset, result, cfg)
     print(f"{args.backend} on {dataset.name}: {dataset.num_frames} frames in {result.runtime_s:.2f} s "
           f"(median {runner.frame_ms(result.frame_seconds)['median']:.2f} ms/frame), results in {args.out}")

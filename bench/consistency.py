@@ -93,8 +93,8 @@ def nees_run(args) -> dict[str, np.ndarray]:
     dataset = matched_drive(cfg.noise, seed, frames)
     out = {}
     for name, ekf_changes in variants.items():
-        run_cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, **ekf_changes))
-        est = runner.run(dataset, "ekf", run_cfg, mode="slam", progress=False).estimate
+        run_cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, mode="slam", **ekf_changes))
+        est = runner.run(dataset, "ekf", run_cfg, progress=False).estimate
         out[name] = metrics.pose_d2(est.world_T_imu, est.pose_cov, dataset.gt_world_T_imu)
     out["t"] = dataset.timestamps - dataset.timestamps[0]
     return out

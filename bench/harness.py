@@ -9,6 +9,7 @@ a failed bench leaves nothing half-written.
 from __future__ import annotations
 
 import concurrent.futures as futures
+import dataclasses
 import datetime as dt
 import multiprocessing
 import os
@@ -32,17 +33,13 @@ BENCH_BACKENDS = ("deadreckon", "ekf", "isam2")
 D2_DOF = 6
 
 
-def _run_task(spec: str, backend: str, cfg, stride: int, max_frames: int | None) -> runner.RunResult:
-    dataset = datasets.load(spec, feature_stride=stride, max_frames=max_frames)
-    return runner.run(dataset, backend, cfg, mode="deadreckon" if backend == "deadreckon" else "slam")
-
-
-def run_all(strides: dict[str, int], cfg, max_frames, jobs) -> dict[str, dict[str, runner.RunResult]]:
-    """Each (dataset, backend) in its own spawned process, ``jobs`` at a time; ``strides``: spec -> feature stride."""
+def run_all(loaded: dict[str, Dataset], cfg, jobs: int) -> dict[str, dict[str, runner.RunResult]]:
+    """Each (dataset, backend) in its own spawned process, ``jobs`` at a time (the EKF in SLAM mode)."""
     ctx = multiprocessing.get_context("spawn")
-    results: dict[str, dict[str, runner.RunResult]] = {s: {} for s in strides}
+    cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, mode="slam"))
+    results: dict[str, dict[str, runner.RunResult]] = {s: {} for s in loaded}
     with futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, max_tasks_per_child=1) as pool:
-        todo = {pool.submit(_run_task, s, b, cfg, k, max_frames): (s, b) for s, k in strides.items() for b in BENCH_BACKENDS}
+        todo = {pool.submit(runner.run, ds, b, cfg): (s, b) for s, ds in loaded.items() for b in BENCH_BACKENDS}
         for fut in futures.as_completed(todo):
             spec, backend = todo[fut]
             results[spec][backend] = fut.result()
@@ -174,7 +171,7 @@ def main(args) -> int:
     names = [d.name for d in loaded.values()]
     if len(set(names)) != len(names):
         raise datasets.DatasetError(f"two datasets share a name ({', '.join(names)}): rename one")
-    results = run_all(strides, cfg, args.max_frames, args.jobs)
+    results = run_all(loaded, cfg, args.jobs)
     out = args.out or default_out()
     summary = {"datasets": {}, "preset": args.preset, "config": config_mod.as_dict(cfg), "machine": {"cpus": os.cpu_count()}}
     figs = {}
@@ -183,17 +180,17 @@ def main(args) -> int:
             res = results[spec]
             summary["datasets"][dataset.name], series = dataset_metrics(dataset, res)
             summary["datasets"][dataset.name]["feature_stride"] = strides[spec]
-            for backend, r in res.items():
-                runner.write(stage / dataset.name, dataset, r, cfg)
+            for r in res.values():
+                runner.write_files(stage / dataset.name, dataset, r, cfg)
             figs[dataset.name] = figures(stage, dataset, res, series)
         files.write_json(stage / "metrics.json", summary)
         (stage / "config.toml").write_text(config_mod.to_toml(cfg))
         report.write(stage, summary, figs)
     if args.out is None:
         latest = out.parent / "latest"
-        if latest.is_symlink() or latest.exists():
-            latest.unlink()
-        latest.symlink_to(out.name)
+        if latest.is_symlink() or not latest.exists():
+            latest.unlink(missing_ok=True)
+            latest.symlink_to(out.name)
     print(report.console_table(summary))
     print(f"report: {out / 'report.html'}")
     return 0

@@ -9,7 +9,7 @@ import logging
 import resource
 import sys
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -18,31 +18,25 @@ from tqdm import tqdm
 from bench import files
 from bench.config import RunConfig, as_dict, to_toml
 from core.datasets import Dataset
-from core.estimation import Estimate, Estimator, frames
+from core.estimation import Estimate, frames
 from filters.ekf import EKF
 from filters.prediction import DeadReckoning
 from smoothers.isam2 import BatchSmoother, ISAM2Smoother
 
 log = logging.getLogger("vislam")
-MODES = ("slam", "mapping", "deadreckon")
-
-
-def _ekf(dataset: Dataset, config: RunConfig, mode: str) -> Estimator:
-    return EKF(dataset.camera, dataset.initial_world_T_imu, config.noise, replace(config.ekf, mode=mode))
 
 
 BACKENDS = {
-    "deadreckon": lambda ds, cfg, mode: DeadReckoning(ds.initial_world_T_imu, cfg.noise),
-    "ekf": _ekf,
-    "isam2": lambda ds, cfg, mode: ISAM2Smoother(ds.camera, ds.initial_world_T_imu, cfg.noise, cfg.isam2),
-    "batch": lambda ds, cfg, mode: BatchSmoother(ds.camera, ds.initial_world_T_imu, cfg.noise, cfg.isam2),
+    "deadreckon": lambda ds, cfg: DeadReckoning(ds.initial_world_T_imu, cfg.noise),
+    "ekf": lambda ds, cfg: EKF(ds.camera, ds.initial_world_T_imu, cfg.noise, cfg.ekf),  # cfg.ekf.mode picks the mode
+    "isam2": lambda ds, cfg: ISAM2Smoother(ds.camera, ds.initial_world_T_imu, cfg.noise, cfg.isam2),
+    "batch": lambda ds, cfg: BatchSmoother(ds.camera, ds.initial_world_T_imu, cfg.noise, cfg.isam2),
 }
 
 
 @dataclass
 class RunResult:
     backend: str
-    mode: str
     estimate: Estimate
     frame_seconds: np.ndarray
     runtime_s: float
@@ -56,10 +50,10 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def run(dataset: Dataset, backend: str, config: RunConfig, mode: str = "slam", progress: bool | None = None,
+def run(dataset: Dataset, backend: str, config: RunConfig, progress: bool | None = None,
         marginal_ids: np.ndarray | None = None) -> RunResult:
     """Feed every frame to a fresh estimator, timing each ``process`` call with ``perf_counter``."""
-    estimator = BACKENDS[backend](dataset, config, mode)
+    estimator = BACKENDS[backend](dataset, config)
     show = sys.stderr.isatty() if progress is None else progress
     seconds = np.zeros(dataset.num_frames)
     failures = 0
@@ -80,7 +74,7 @@ def run(dataset: Dataset, backend: str, config: RunConfig, mode: str = "slam", p
     else:
         estimate = estimator.result()
     runtime = time.perf_counter() - start
-    return RunResult(backend, mode, estimate, seconds, runtime, peak_rss_mb(), failures)
+    return RunResult(backend, estimate, seconds, runtime, peak_rss_mb(), failures)
 
 
 def frame_ms(seconds: np.ndarray) -> dict:
@@ -93,7 +87,7 @@ def run_summary(dataset: Dataset, result: RunResult, config: RunConfig) -> dict:
     return {
         "dataset": dataset.statistics(),
         "backend": result.backend,
-        "mode": result.mode,
+        "mode": config.ekf.mode if result.backend == "ekf" else result.backend,
         "runtime_s": result.runtime_s,
         "frame_ms": frame_ms(result.frame_seconds),
         "real_time_factor": dataset.duration / result.runtime_s if result.runtime_s > 0 else None,
@@ -105,16 +99,22 @@ def run_summary(dataset: Dataset, result: RunResult, config: RunConfig) -> dict:
     }
 
 
-def write(out: Path, dataset: Dataset, result: RunResult, config: RunConfig) -> None:
-    """``<backend>_trajectory.tum``, ``<backend>_landmarks.csv``, ``<backend>_run.json`` (+ covariances)."""
+def write_files(folder: Path, dataset: Dataset, result: RunResult, config: RunConfig) -> None:
+    """``<backend>_trajectory.tum``, ``<backend>_landmarks.csv``, ``<backend>_run.json`` (+ covariances) in ``folder``."""
     name, est = result.backend, result.estimate
+    folder.mkdir(parents=True, exist_ok=True)
+    files.write_tum(folder / f"{name}_trajectory.tum", dataset.timestamps, est.world_T_imu)
+    if est.smoothed_world_T_imu is not None:
+        files.write_tum(folder / f"{name}_smoothed_trajectory.tum", dataset.timestamps, est.smoothed_world_T_imu)
+    files.write_landmarks(folder / f"{name}_landmarks.csv", est.landmark_ids, est.landmarks, est.landmark_cov)
+    if est.pose_cov is not None:
+        np.savez_compressed(folder / f"{name}_pose_cov.npz", timestamps=dataset.timestamps, pose_cov=est.pose_cov,
+                            **{k: np.asarray(v) for k, v in est.per_frame.items()})
+    files.write_json(folder / f"{name}_run.json", run_summary(dataset, result, config))
+
+
+def write(out: Path, dataset: Dataset, result: RunResult, config: RunConfig) -> None:
+    """The files of one run and the resolved ``config.toml``, staged into ``out``."""
     with files.StagedDir(out) as stage:
-        files.write_tum(stage / f"{name}_trajectory.tum", dataset.timestamps, est.world_T_imu)
-        if est.smoothed_world_T_imu is not None:
-            files.write_tum(stage / f"{name}_smoothed_trajectory.tum", dataset.timestamps, est.smoothed_world_T_imu)
-        files.write_landmarks(stage / f"{name}_landmarks.csv", est.landmark_ids, est.landmarks, est.landmark_cov)
-        if est.pose_cov is not None:
-            np.savez_compressed(stage / f"{name}_pose_cov.npz", timestamps=dataset.timestamps, pose_cov=est.pose_cov,
-                                **{k: np.asarray(v) for k, v in est.per_frame.items()})
-        files.write_json(stage / f"{name}_run.json", run_summary(dataset, result, config))
+        write_files(stage, dataset, result, config)
         (stage / "config.toml").write_text(to_toml(config))

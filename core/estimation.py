@@ -11,6 +11,7 @@ from typing import Iterator, Protocol
 
 import numpy as np
 
+from core import se3
 from core.datasets.base import Dataset
 
 
@@ -38,6 +39,11 @@ def frames(dataset: Dataset) -> Iterator[Frame]:
             yield Frame(k, float(t[k]), float(t[k] - t[k - 1]), u[k - 1], ids, px)
 
 
+def motion_increment(u: np.ndarray, tau: float) -> np.ndarray:
+    """The measured body motion of a step, ``exp(tau u^)`` (4x4): the EKF's prediction and the smoother's between factor."""
+    return se3.exp(float(tau) * np.asarray(u, dtype=float))
+
+
 @dataclass(frozen=True)
 class NoiseModel:
     """Noise models and gates shared by every backend, so that their estimates are comparable.
@@ -54,6 +60,16 @@ class NoiseModel:
     prior_sigma: tuple[float, ...] = (1e-3, 1e-3, 1e-3, 1e-4, 1e-4, 1e-4)  # first pose, m and rad
     min_disparity: float = 0.5  # px; observations at or below are never used
     max_depth: float = 120.0  # m; farther triangulations are never used
+
+    def __post_init__(self):
+        if len(self.process_noise) != 6 or min(self.process_noise) < 0:
+            raise ValueError(f"process_noise must be 6 values >= 0, got {self.process_noise}")
+        if len(self.prior_sigma) != 6 or min(self.prior_sigma) <= 0:
+            raise ValueError(f"prior_sigma must be 6 values > 0, got {self.prior_sigma}")
+        if not self.pixel_sigma > 0:
+            raise ValueError(f"pixel_sigma must be > 0 px, got {self.pixel_sigma}")
+        if self.min_disparity < 0 or not self.max_depth > 0:
+            raise ValueError("min_disparity must be >= 0 px and max_depth > 0 m")
 
     def W(self, tau: float) -> np.ndarray:
         return tau * np.diag(self.process_noise)

@@ -9,12 +9,12 @@ from __future__ import annotations
 import numpy as np
 
 from core import se3
-from core.estimation import Estimate, Frame, NoiseModel
+from core.estimation import Estimate, Frame, NoiseModel, motion_increment
 
 
 def motion(mu: np.ndarray, u: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:
     """The predicted mean and the 6x6 state-transition Jacobian ``A``."""
-    step = se3.exp(tau * np.asarray(u))
+    step = motion_increment(u, tau)
     return mu @ step, se3.adjoint(se3.inverse(step))
 
 

@@ -24,7 +24,7 @@ import numpy as np
 
 from core import se3
 from core.camera import StereoCamera
-from core.estimation import NoiseModel
+from core.estimation import NoiseModel, motion_increment
 
 _POSE_CHR, _LANDMARK_CHR = "x", "l"
 _MIN_TAU = 1e-6  # s; a zero time step would make W singular
@@ -90,15 +90,10 @@ def prior_factor(world_T_imu0: np.ndarray, noise: NoiseModel) -> gtsam.Nonlinear
     return gtsam.PriorFactorPose3(X(0), pose3(world_T_imu0), gaussian(se3.covariance_to_gtsam(noise.prior_covariance)))
 
 
-def motion_step(u: np.ndarray, tau: float) -> np.ndarray:
-    """The measured increment ``Exp(tau u)`` (4x4), as in the EKF prediction."""
-    return se3.exp(float(tau) * np.asarray(u, dtype=float))
-
-
 def between_factor(k: int, u: np.ndarray, tau: float, noise: NoiseModel) -> gtsam.NonlinearFactor:
     """``X(k-1) -> X(k)``: measurement ``Exp(tau u)``, covariance the EKF's ``W(tau)`` in GTSAM order."""
     W = noise.W(max(float(tau), _MIN_TAU))
-    return gtsam.BetweenFactorPose3(X(k - 1), X(k), pose3(motion_step(u, tau)), gaussian(se3.covariance_to_gtsam(W)))
+    return gtsam.BetweenFactorPose3(X(k - 1), X(k), pose3(motion_increment(u, tau)), gaussian(se3.covariance_to_gtsam(W)))
 
 
 class StereoFactory:

@@ -31,7 +31,7 @@ import gtsam
 import numpy as np
 
 from core.camera import StereoCamera
-from core.estimation import Estimate, Frame, NoiseModel
+from core.estimation import Estimate, Frame, NoiseModel, motion_increment
 from smoothers import graph as G
 from smoothers.graph import L, X
 
@@ -92,14 +92,32 @@ class ISAM2Config:
     batch_method: str = "lm"  # BatchSmoother: "lm" (diagonal damping) or "dogleg"
     batch_max_iterations: int = 100
 
+    def __post_init__(self):
+        def positive_or_none(name, minimum=0.0):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, (int, float)) and v > minimum):
+                raise ValueError(f"{name} must be a number > {minimum} or None, got {v!r}")
+
+        if self.factorization.upper() not in ("CHOLESKY", "QR"):
+            raise ValueError(f"factorization must be 'CHOLESKY' or 'QR', got {self.factorization!r}")
+        if self.batch_method not in ("lm", "dogleg"):
+            raise ValueError(f"batch_method must be 'lm' or 'dogleg', got {self.batch_method!r}")
+        if self.fixed_lag is not None and not (isinstance(self.fixed_lag, int) and self.fixed_lag >= 2):
+            raise ValueError(f"fixed_lag must be at least 2 frames (or None), got {self.fixed_lag!r}")
+        for name in ("huber_k", "reprojection_chi2", "relinearize_landmark_m"):
+            positive_or_none(name)
+        if self.relinearize_threshold < 0 or self.reprojection_floor_px < 0 or self.min_depth < 0:
+            raise ValueError("relinearize_threshold, reprojection_floor_px and min_depth must be >= 0")
+        if min(self.relinearize_skip, self.marginalize_every, self.max_recovery_attempts, self.batch_max_iterations) < 1:
+            raise ValueError("relinearize_skip, marginalize_every, max_recovery_attempts and batch_max_iterations must be >= 1")
+        if self.final_updates < 0:
+            raise ValueError(f"final_updates must be >= 0, got {self.final_updates}")
+
     def isam2_params(self) -> gtsam.ISAM2Params:
         p = gtsam.ISAM2Params()
         p.setRelinearizeThreshold(self.relinearize_threshold)
         p.relinearizeSkip = self.relinearize_skip
-        try:
-            p.setFactorization(self.factorization.upper())
-        except Exception as exc:  # pragma: no cover - GTSAM's message is unhelpful
-            raise ValueError(f"factorization must be 'CHOLESKY' or 'QR', got {self.factorization!r}") from exc
+        p.setFactorization(self.factorization.upper())
         return p
 
 
@@ -151,7 +169,7 @@ class _GraphFrontEnd:
             pose = self.world_T_imu0
             motion = [G.prior_factor(pose, self.noise)]
         else:
-            pose = self._pose_estimate(k - 1) @ G.motion_step(frame.u, frame.tau)
+            pose = self._pose_estimate(k - 1) @ motion_increment(frame.u, frame.tau)
             motion = [G.between_factor(k, frame.u, frame.tau, self.noise)]
         values.insert(X(k), G.pose3(pose))
 
@@ -252,8 +270,6 @@ class ISAM2Smoother(_GraphFrontEnd):
     def __init__(self, camera: StereoCamera, world_T_imu0: np.ndarray, noise: NoiseModel = NoiseModel(),
                  config: ISAM2Config = ISAM2Config()):
         super().__init__(camera, world_T_imu0, noise, config)
-        if config.fixed_lag is not None and config.fixed_lag < 2:
-            raise ValueError(f"fixed_lag must be at least 2 frames (or None), got {config.fixed_lag}")
         self._params = config.isam2_params()
         self.isam = gtsam.ISAM2(self._params)
         # The ledger of live factors: position -> (factor, landmark id or -1); slots in the ISAM2 object.

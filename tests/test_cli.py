@@ -122,9 +122,30 @@ def test_console_entry_point_has_no_traceback(tmp_path):
     ("[ekf]\nretire_after = 2.5\n", "whole number"),
     ("[ekf]\nmode = 'fly'\n", "mode"),
     ("[noise\n", "not valid TOML"),
+    ("[noise]\npixel_sigma = 0\n", "pixel_sigma"),
+    ("[isam2]\nfixed_lag = 1\n", "fixed_lag"),
+    ("[isam2]\nfactorization = 'LU'\n", "factorization"),
 ])
 def test_bad_config_is_one_line_exit_2(tmp_path, capsys, toml, message):
     cfg = tmp_path / "c.toml"
     cfg.write_text(toml)
     code, _, err = run_cli(capsys, "dump-config", "--config", cfg)
     assert code == 2 and message in err and err.count("\n") == 1
+
+
+def test_synth_rejects_a_drive_without_frames(tmp_path, capsys):
+    code, _, err = run_cli(capsys, "synth", tmp_path / "s.npz", "--frames", "0")
+    assert code == 2 and "at least 2 frames" in err and not (tmp_path / "s.npz").exists()
+    assert not list(tmp_path.iterdir())
+
+
+def test_run_json_is_strict_and_records_the_mode(tmp_path, capsys):
+    import json
+
+    out = tmp_path / "m"
+    assert run_cli(capsys, "run", "synthetic-small", "--backend", "ekf", "--mode", "mapping", "--max-frames", "30",
+                   "--out", out)[0] == 0
+    text = (out / "ekf_run.json").read_text()
+    summary = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard JSON constant {c}"))
+    assert summary["mode"] == "mapping" and summary["config"]["ekf"]["mode"] == "mapping"
+    assert tomllib.loads((out / "config.toml").read_text())["ekf"]["mode"] == "mapping"

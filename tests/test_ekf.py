@@ -301,9 +301,10 @@ def test_retired_landmark_seen_again_is_reinitialised():
 
 
 def test_numerical_failure_skips_the_update_without_nan(small_drive):
-    """Zero noise everywhere makes every innovation covariance singular: each update is skipped and counted."""
+    """A Cholesky factorisation that fails on every frame: each update is skipped and counted, nothing is NaN."""
     data = small_drive.select(max_frames=8)
-    est = run(data, NoiseModel(process_noise=(0.0,) * 6, pixel_sigma=0.0, prior_sigma=(0.0,) * 6))
+    with mock.patch("numpy.linalg.cholesky", side_effect=np.linalg.LinAlgError("not positive definite")):
+        est = run(data)
     assert est.stats["numerical_failures"] == data.num_frames - 1
     assert est.stats["observations_used"] == 0
     assert np.all(np.isfinite(est.world_T_imu)) and np.all(np.isfinite(est.landmarks))

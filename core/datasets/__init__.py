@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Callable
 
 from core.datasets import course2019, course2021, course2025, kitti_vo, synthetic
-from core.datasets.base import Dataset, DatasetError, Observations, dead_reckoning
+from core.datasets.base import Dataset, DatasetError, Observations
 from core.datasets.sources import DictSource, NpzSource
 
 # File layouts, by the release they come from. Each module has RELEASE, SIGNATURE (its required keys) and load(source).
@@ -29,7 +29,7 @@ BUILTINS: dict[str, tuple[str, Callable[[], Dataset]]] = {
                    kitti_vo.load),
 }
 
-__all__ = ["Dataset", "DatasetError", "Observations", "LAYOUTS", "BUILTINS", "load", "dead_reckoning"]
+__all__ = ["Dataset", "DatasetError", "Observations", "LAYOUTS", "BUILTINS", "load"]
 
 
 def detect_layout(keys: frozenset[str], name: str):

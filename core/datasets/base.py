@@ -6,7 +6,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from core import se3
 from core.camera import StereoCamera
 
 
@@ -179,6 +178,16 @@ def camera_from_K(name: str, K: np.ndarray, baseline: float, cam_T_imu: np.ndarr
     return StereoCamera(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), b, cam_T_imu)
 
 
+def ground_truth(source, T: int, M: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """``gt_world_T_imu`` (4, 4, T) -> (T, 4, 4) and ``gt_landmarks`` (3, M) -> (M, 3), where the file has them."""
+    poses = landmarks = None
+    if "gt_world_T_imu" in source.keys:
+        poses = np.moveaxis(require_shape("gt_world_T_imu", source.get("gt_world_T_imu"), (4, 4, T)), -1, 0)
+    if "gt_landmarks" in source.keys:
+        landmarks = require_shape("gt_landmarks", source.get("gt_landmarks"), (3, M)).T
+    return poses, landmarks
+
+
 def build(name: str, release: str, timestamps, linear, angular, camera: StereoCamera, observations: Observations,
           num_landmarks: int, gt_world_T_imu=None, gt_landmarks=None, gt_kind="ground truth") -> Dataset:
     """Validate the pieces every layout has and assemble a `Dataset`.
@@ -201,13 +210,3 @@ def build(name: str, release: str, timestamps, linear, angular, camera: StereoCa
             raise DatasetError(f"'gt_landmarks' has shape {gt_landmarks.shape}, expected ({num_landmarks}, 3)")
     return Dataset(name, release, t, np.hstack([v, w]), camera, observations, int(num_landmarks),
                    gt_world_T_imu, gt_landmarks, None if gt_world_T_imu is None else gt_kind)
-
-
-def dead_reckoning(timestamps: np.ndarray, velocities: np.ndarray, world_T_imu0: np.ndarray) -> np.ndarray:
-    """``T_{k+1} = T_k exp(tau_k u_k^)``, ``tau_k = t_{k+1} - t_k``: the poses (T, 4, 4)."""
-    steps = se3.exp(np.diff(timestamps)[:, None] * velocities[:-1])
-    poses = np.empty((timestamps.size, 4, 4))
-    poses[0] = world_T_imu0
-    for k, step in enumerate(steps):
-        poses[k + 1] = poses[k] @ step
-    return poses

@@ -13,7 +13,8 @@ from dataclasses import replace
 import numpy as np
 
 from core import se3
-from core.datasets.base import Dataset, DatasetError, build, camera_from_K, check_rigid, require_shape, time_vector
+from core.datasets.base import (Dataset, DatasetError, build, camera_from_K, check_rigid, ground_truth, require_shape,
+                                time_vector)
 
 RELEASE = "2025"
 SIGNATURE = frozenset({"v_t", "w_t", "timestamps", "features", "K_l", "K_r", "extL_T_imu", "extR_T_imu"})
@@ -34,4 +35,4 @@ def load(source) -> Dataset:
     if shift:
         obs = replace(obs, pixels=obs.pixels + np.array([0.0, 0.0, shift, 0.0]))
     return build(source.path.stem, RELEASE, time_vector("timestamps", source.get("timestamps"), T),
-                 source.get("v_t"), source.get("w_t"), camera, obs, M)
+                 source.get("v_t"), source.get("w_t"), camera, obs, M, *ground_truth(source, T, M))

@@ -5,18 +5,14 @@ from __future__ import annotations
 import numpy as np
 
 from core.camera import StereoCamera
-from core.datasets.base import Dataset, build, camera_from_K, require_shape, time_vector
+from core.datasets.base import Dataset, build, camera_from_K, ground_truth, require_shape, time_vector
 
 
 def load_course_npz(source, release: str, angular_key: str, cam_T_imu: np.ndarray) -> Dataset:
     """Assemble a `Dataset` from a course npz whose extrinsic the caller has already resolved."""
     (_, M, T), obs = source.features()
     camera: StereoCamera = camera_from_K("K", source.get("K"), source.get("b"), cam_T_imu)
-    gt_poses = gt_landmarks = None
-    if "gt_world_T_imu" in source.keys:
-        gt_poses = np.moveaxis(require_shape("gt_world_T_imu", source.get("gt_world_T_imu"), (4, 4, T)), -1, 0)
-    if "gt_landmarks" in source.keys:
-        gt_landmarks = require_shape("gt_landmarks", source.get("gt_landmarks"), (3, M)).T
+    gt_poses, gt_landmarks = ground_truth(source, T, M)
     return build(
         source.path.stem, release,
         time_vector("time_stamps", source.get("time_stamps"), T),

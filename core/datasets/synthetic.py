@@ -44,6 +44,12 @@ class SyntheticConfig:
     velocity_noise_density: tuple[float, ...] = (0.03, 0.01, 0.01, 0.0005, 0.0005, 0.0005)  # per sqrt(s)
     velocity_bias: tuple[float, ...] = (0.02, 0.0, 0.0, 0.0, 0.0, 0.0005)
 
+    def __post_init__(self):
+        if self.frames < 2 or self.rate_hz <= 0:
+            raise ValueError(f"a drive needs at least 2 frames and a positive rate, got {self.frames} at {self.rate_hz} Hz")
+        if not 0.0 <= self.outlier_fraction < 1.0 or self.pixel_sigma < 0:
+            raise ValueError("outlier_fraction must be in [0, 1) and pixel_sigma >= 0")
+
 
 PRESETS = {
     "default": SyntheticConfig(),
