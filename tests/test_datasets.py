@@ -118,12 +118,14 @@ def test_2025_layout(tmp_path, small_drive):
         "extL_T_imu": regular_T_optical @ cam.cam_T_imu,
         "extR_T_imu": regular_T_optical @ right_T_left @ cam.cam_T_imu,
         "unknown_key": "tolerated",
+        "gt_world_T_imu": np.moveaxis(small_drive.gt_world_T_imu, 0, -1),
     }
     path = tmp_path / "dataset99.npy"
     np.save(path, data, allow_pickle=True)
     ds = datasets.load(path)
     assert ds.release == "2025"
     assert_same_data(ds, small_drive)
+    assert np.allclose(ds.gt_world_T_imu, small_drive.gt_world_T_imu) and ds.gt_landmarks is None
 
 
 def test_real_03_extrinsic_fix_sign():
