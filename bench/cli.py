@@ -45,6 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("data", metavar="DATA", help="a dataset file or a built-in name")
     p.add_argument("--backend", required=True, choices=["deadreckon", "ekf", "isam2", "batch"])
     p.add_argument("--mode", default="slam", choices=["slam", "mapping", "deadreckon"], help="EKF mode (sets ekf.mode)")
+    p.add_argument("--marginals", action="store_true",
+                   help="isam2/batch: landmark marginal covariances in the CSV (100+ ms per landmark)")
     p.add_argument("--out", type=Path, default=Path("results/run"), metavar="DIR")
     _config(p)
     _selection(p)
@@ -119,13 +121,18 @@ def cmd_dump_config(args) -> int:
 
 
 def cmd_run(args) -> int:
+    import numpy as np
+
     from bench import config, runner
     from core import datasets
 
     cfg = config.load(args.config, args.preset)
     cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, mode=args.mode))
     dataset = datasets.load(args.data, feature_stride=args.feature_stride, max_frames=args.max_frames)
-    result = runner.run(dataset, args.backend, cfg)
+    marginal_ids = None
+    if args.marginals and args.backend in ("isam2", "batch"):
+        marginal_ids = np.unique(dataset.observations.landmark_ids)
+    result = runner.run(dataset, args.backend, cfg, marginal_ids=marginal_ids)
     runner.write(args.out, dataset, result, cfg)
     print(f"{args.backend} on {dataset.name}: {dataset.num_frames} frames in {result.runtime_s:.2f} s "
           f"(median {runner.frame_ms(result.frame_seconds)['median']:.2f} ms/frame), results in {args.out}")

@@ -37,18 +37,19 @@ def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def write_landmarks(path: Path, ids: np.ndarray, points: np.ndarray, cov: np.ndarray | None) -> None:
-    """``id,x,y,z`` and, with covariances, the upper triangle ``cxx,cxy,cxz,cyy,cyz,czz``."""
-    columns = ["id", "x", "y", "z"]
-    data = [ids.astype(float)[:, None], points]
-    if cov is not None:
-        iu = np.triu_indices(3)
-        columns += ["cxx", "cxy", "cxz", "cyy", "cyz", "czz"]
-        data.append(cov[:, iu[0], iu[1]])
-    table = np.hstack(data) if len(ids) else np.zeros((0, len(columns)))
+    """``id,x,y,z`` and, where the backend has covariances, the upper triangle ``cxx,cxy,cxz,cyy,cyz,czz``
+    (empty fields for landmarks without one, e.g. iSAM2 marginals that were not asked for)."""
+    with_cov = cov is not None and bool(np.isfinite(cov).any())
+    columns = ["id", "x", "y", "z"] + (["cxx", "cxy", "cxz", "cyy", "cyz", "czz"] if with_cov else [])
+    iu = np.triu_indices(3)
     with open(path, "w") as fh:
         fh.write(",".join(columns) + "\n")
-        for row in table:
-            fh.write(f"{int(row[0])}," + ",".join(f"{v:.9g}" for v in row[1:]) + "\n")
+        for k, lid in enumerate(ids):
+            row = [str(int(lid))] + [f"{v:.9g}" for v in points[k]]
+            if with_cov:
+                c = cov[k][iu]
+                row += [f"{v:.9g}" for v in c] if np.all(np.isfinite(c)) else [""] * 6
+            fh.write(",".join(row) + "\n")
 
 
 def read_landmarks(path: Path) -> tuple[np.ndarray, np.ndarray]:
