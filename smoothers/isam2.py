@@ -152,10 +152,11 @@ class _GraphFrontEnd:
         raise NotImplementedError
 
     # -- the frame -------------------------------------------------------------------------
-    def _initial_landmarks(self, world_T_imu: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """Points (n, 3) triangulated at their first accepted sighting (a hook for tests)."""
-        m, _, _ = self.camera.triangulate(world_T_imu, z, self.noise.pixel_sigma**2)
-        return m
+    def _initial_landmarks(self, world_T_imu: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Points (n, 3) triangulated at their first accepted sighting and their pixel-noise covariances
+        (n, 3, 3) (a hook for tests)."""
+        m, cov, _ = self.camera.triangulate(world_T_imu, z, self.noise.pixel_sigma**2)
+        return m, cov
 
     def process(self, frame: Frame) -> None:
         k = int(frame.k)
@@ -218,8 +219,7 @@ class _GraphFrontEnd:
                     stereo.append((lid, self.stereo(k, lid, z[r])))
             if new_rows:
                 rows = np.array(new_rows)
-                m = self._initial_landmarks(pose, z[rows])
-                _, cov, _ = self.camera.triangulate(pose, z[rows], self.noise.pixel_sigma**2)
+                m, cov = self._initial_landmarks(pose, z[rows])
                 for r, point, P in zip(rows, m, cov):
                     lid = int(ids[r])
                     self._lm_cov[lid] = P

@@ -183,10 +183,10 @@ class _BehindAtInitialisation(ISAM2Smoother):
     """Puts the first new landmark of every frame behind the camera (mirrors its triangulation)."""
 
     def _initial_landmarks(self, world_T_imu, z):
-        m = super()._initial_landmarks(world_T_imu, z)
+        m, cov = super()._initial_landmarks(world_T_imu, z)
         q = self.camera.world_to_camera(world_T_imu, m)
         q[0] *= -1.0
-        return se3.transform_points(world_T_imu @ self.camera.imu_T_cam, q)
+        return se3.transform_points(world_T_imu @ self.camera.imu_T_cam, q), cov
 
 
 def test_landmark_behind_the_camera_after_initialisation_is_recovered(tiny_drive):
