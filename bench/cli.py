@@ -15,7 +15,25 @@ EXIT_USER_ERROR = 2
 
 def _selection(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--feature-stride", type=int, default=1, metavar="K", help="keep every K-th landmark id")
-    parser.add_argument("--max-frames", type=int, default=None, metavar="N", help="use only the first N frames")
+    parser.add_argument("--max-frames", type=int, default=None, metavar="N", help="use at most N frames")
+    parser.add_argument("--frame-range", type=frame_range, default=None, metavar="START:STOP",
+                        help="use frames START to STOP-1 (before --max-frames)")
+
+
+def frame_range(text: str) -> tuple[int, int]:
+    try:
+        start, stop = (int(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected START:STOP, got {text!r}") from None
+    return start, stop
+
+
+def load_selected(spec, args, feature_stride: int | None = None):
+    """A dataset with the selection flags of ``args`` applied."""
+    from core import datasets
+
+    return datasets.load(spec, feature_stride=args.feature_stride if feature_stride is None else feature_stride,
+                         max_frames=args.max_frames, frame_range=args.frame_range)
 
 
 def _config(parser: argparse.ArgumentParser) -> None:
@@ -124,11 +142,10 @@ def cmd_run(args) -> int:
     import numpy as np
 
     from bench import config, runner
-    from core import datasets
 
     cfg = config.load(args.config, args.preset)
     cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, mode=args.mode))
-    dataset = datasets.load(args.data, feature_stride=args.feature_stride, max_frames=args.max_frames)
+    dataset = load_selected(args.data, args)
     marginal_ids = None
     if args.marginals and args.backend in ("isam2", "batch"):
         marginal_ids = np.unique(dataset.observations.landmark_ids)

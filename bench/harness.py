@@ -167,7 +167,9 @@ def main(args) -> int:
         strides = {s: k if args.feature_stride == 1 else args.feature_stride for s, k in DEFAULT_DATA.items()}
     if args.jobs < 1:
         raise datasets.DatasetError(f"--jobs must be >= 1, got {args.jobs}")
-    loaded = {s: datasets.load(s, feature_stride=k, max_frames=args.max_frames) for s, k in strides.items()}
+    from bench.cli import load_selected
+
+    loaded = {s: load_selected(s, args, feature_stride=k) for s, k in strides.items()}
     names = [d.name for d in loaded.values()]
     if len(set(names)) != len(names):
         raise datasets.DatasetError(f"two datasets share a name ({', '.join(names)}): rename one")
