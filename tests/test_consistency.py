@@ -5,6 +5,8 @@ Both backends share the noise models, priors and gates; the smoother runs withou
 EKF should match. The fixed drive keeps its landmarks within 20 m, where a stereo triangulation is
 close to Gaussian: with far points (60 m, 1 px of disparity noise is ~16% of depth) the EKF is
 overconfident against ground truth, which is measured by the Monte Carlo below, not hidden here.
+The pose d2 median (<= 1) is not met yet, on either drive: that check is a strict xfail, so it
+turns red, and must be un-marked, the day the EKF meets it; the other checks are asserted.
 """
 
 import dataclasses
@@ -46,21 +48,32 @@ def fixed_runs(fixed_drive):
     return {b: runner.run(fixed_drive, b, CFG).estimate for b in ("ekf", "isam2")}
 
 
-@pytest.mark.xfail(strict=True, reason="fixed drive: pose d2 median 1.26 > 1 (p95 10.2, landmarks 100%, traj RMSE "
-                                       "0.059 m over 87 m): the EKF is slightly overconfident against the smoother (issue 6)")
-def test_ekf_is_consistent_with_the_smoother_on_the_fixed_drive(fixed_runs):
-    report = consistency.compare(fixed_runs["ekf"], fixed_runs["isam2"])
-    assert report.passed, str(report)
-
-
-@pytest.mark.xfail(strict=True, reason="kitti00-vo: pose d2 median 2.6 > 1 (p95 10.9, landmarks 95%): the EKF "
-                                       "is not yet consistent with the smoother on real tracks (issue 6)")
-def test_ekf_is_consistent_with_the_smoother_on_kitti00_vo():
+@pytest.fixture(scope="module")
+def kitti_runs():
     cfg = matched_config(max_depth=25.0)
     ds = datasets.load("kitti00-vo", feature_stride=3)
-    runs = {b: runner.run(ds, b, cfg).estimate for b in ("ekf", "isam2")}
+    return {b: runner.run(ds, b, cfg).estimate for b in ("ekf", "isam2")}
+
+
+# What the EKF meets today: the pose d2 tail, the map and the trajectory difference.
+PASSING_CHECKS = ("95th percentile", "common landmarks", "trajectory difference")
+
+
+@pytest.mark.parametrize("runs", ["fixed_runs", "kitti_runs"])
+def test_ekf_tail_map_and_trajectory_agree_with_the_smoother(runs, request):
+    runs = request.getfixturevalue(runs)
     report = consistency.compare(runs["ekf"], runs["isam2"])
-    assert report.passed, str(report)
+    failed = [f for f in report.failures if any(check in f for check in PASSING_CHECKS)]
+    assert not failed, str(report)
+
+
+@pytest.mark.xfail(strict=True, reason="pose d2 median: fixed drive 1.26, kitti00-vo 2.6 (> 1): the EKF is slightly "
+                                       "overconfident against the smoother's online estimate (issue 6)")
+@pytest.mark.parametrize("runs", ["fixed_runs", "kitti_runs"])
+def test_ekf_pose_d2_median_agrees_with_the_smoother(runs, request):
+    runs = request.getfixturevalue(runs)
+    report = consistency.compare(runs["ekf"], runs["isam2"])
+    assert report.d2_median <= consistency.D2_MEDIAN_MAX, str(report)
 
 
 def test_check_fails_for_an_overconfident_ekf(fixed_runs):
