@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from bench import metrics
+from core import chi2
 from core.estimation import Estimate
 
 D2_MEDIAN_MAX = 1.0
@@ -112,7 +113,7 @@ def monte_carlo(cfg, runs: int, jobs: int = 1, frames: int | None = None, varian
             results = list(pool.map(nees_run, tasks))
     else:
         results = [nees_run(t) for t in tasks]
-    lo, hi = metrics.anees_bounds(6, runs)
+    lo, hi = chi2.mean_bounds(6, runs)
     out = {"runs": runs, "bounds": (lo, hi), "t": results[0]["t"], "anees": {}, "summary": {}}
     for name in variants:
         anees = np.mean([r[name] for r in results], axis=0)

@@ -23,7 +23,7 @@ import numpy as np  # noqa: E402
 
 from bench import config as config_mod  # noqa: E402
 from bench import files, metrics, plots, report, runner  # noqa: E402
-from core import datasets  # noqa: E402
+from core import chi2, datasets  # noqa: E402
 from core.datasets import Dataset  # noqa: E402
 
 # The built-in default, with a feature stride each: kitti00-vo keeps ~1,300 landmarks in view, where
@@ -138,7 +138,7 @@ def figures(stage: Path, dataset: Dataset, results: dict[str, runner.RunResult],
     save(fig, "landmarks", "Histogram of the EKF − iSAM2 landmark distance on common ids.")
 
     fig, ax = plt.subplots(figsize=(7.5, 4))
-    lo, hi = metrics.chi2_quantile(0.025, D2_DOF), metrics.chi2_quantile(0.975, D2_DOF)
+    lo, hi = chi2.quantile(0.025, D2_DOF), chi2.quantile(0.975, D2_DOF)
     plots.d2_over_time(ax, t, series["d2"], lo, hi, D2_DOF)
     save(fig, "d2", "Per-pose d² of the EKF against iSAM2's online estimate with the χ²(6) 95% band.")
     return out

@@ -105,37 +105,3 @@ def common_landmarks(ids_a: np.ndarray, ids_b: np.ndarray) -> tuple[np.ndarray, 
     """Ids present in both and their row indices in each."""
     return np.intersect1d(ids_a, ids_b, return_indices=True)
 
-
-def chi2_quantile(p: float, dof: float) -> float:
-    """Chi-square quantile by Wilson-Hilferty (1931): ``k (1 - 2/(9k) + z sqrt(2/(9k)))^3``.
-
-    Within 0.3% of the exact value for dof >= 3 at the 1-99% levels used here.
-    """
-    z = normal_quantile(p)
-    c = 2.0 / (9.0 * dof)
-    return float(dof * (1.0 - c + z * np.sqrt(c)) ** 3)
-
-
-def normal_quantile(p: float) -> float:
-    """Standard normal quantile (Acklam's rational approximation, relative error < 1.2e-9)."""
-    a = [-3.969683028665376e01, 2.209460984245205e02, -2.759285104469687e02, 1.383577518672690e02,
-         -3.066479806614716e01, 2.506628277459239e00]
-    b = [-5.447609879822406e01, 1.615858368580409e02, -1.556989798598866e02, 6.680131188771972e01,
-         -1.328068155288572e01]
-    c = [-7.784894002430293e-03, -3.223964580411365e-01, -2.400758277161838e00, -2.549732539343734e00,
-         4.374664141464968e00, 2.938163982698783e00]
-    d = [7.784695709041462e-03, 3.224671290700398e-01, 2.445134137142996e00, 3.754408661907416e00]
-    if p < 0.02425:
-        q = np.sqrt(-2 * np.log(p))
-        return (((((c[0] * q + c[1]) * q + c[2]) * q + c[3]) * q + c[4]) * q + c[5]) / ((((d[0] * q + d[1]) * q + d[2]) * q + d[3]) * q + 1)
-    if p > 1 - 0.02425:
-        return -normal_quantile(1 - p)
-    q = p - 0.5
-    r = q * q
-    return (((((a[0] * r + a[1]) * r + a[2]) * r + a[3]) * r + a[4]) * r + a[5]) * q / (((((b[0] * r + b[1]) * r + b[2]) * r + b[3]) * r + b[4]) * r + 1)
-
-
-def anees_bounds(dof: int, runs: int, level: float = 0.95) -> tuple[float, float]:
-    """Two-sided bounds of the average NEES of ``runs`` runs: ``chi2(N dof) quantiles / N``."""
-    a = (1.0 - level) / 2.0
-    return chi2_quantile(a, dof * runs) / runs, chi2_quantile(1 - a, dof * runs) / runs

@@ -40,7 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core import se3
+from core import chi2, se3
 from core.camera import StereoCamera
 from core.estimation import Estimate, Frame, NoiseModel
 from filters import ekf_update as upd
@@ -92,7 +92,7 @@ class EKFConfig:
         if not self.landmark_init_var > 0:
             raise ValueError(f"landmark_init_var must be positive, got {self.landmark_init_var}")
         if self.chi2_probability is not None:
-            upd.chi2_quantile_4dof(self.chi2_probability)  # validates the range
+            chi2.quantile(self.chi2_probability, 4)  # validates the range
         if self.retire_after is not None and self.retire_after < 1:
             raise ValueError(f"retire_after must be >= 1 frame or None, got {self.retire_after}")
         if not self.min_predicted_depth >= 0:
@@ -100,7 +100,7 @@ class EKFConfig:
 
     @property
     def chi2_gate(self) -> float:
-        return np.inf if self.chi2_probability is None else upd.chi2_quantile_4dof(self.chi2_probability)
+        return np.inf if self.chi2_probability is None else chi2.quantile(self.chi2_probability, 4)
 
 
 class EKF:

@@ -9,23 +9,8 @@ it to the rows it touches. Pixel noise is ``R = pixel_var I``.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
-
-
-def chi2_quantile_4dof(p: float) -> float:
-    """``x`` with ``P(chi2_4 <= x) = p``; for 4 dof the CDF is ``1 - exp(-x/2) (1 + x/2)`` (closed form)."""
-    if not 0.0 < p < 1.0:
-        raise ValueError(f"chi-square probability must be in (0, 1), got {p}")
-    tail = math.log1p(-p)  # solve g(y) = log(1 + y) - y - log(1 - p) = 0 for y = x/2 > 0 (g decreasing)
-    lo, hi = 0.0, 1.0
-    while math.log1p(hi) - hi > tail:
-        hi *= 2.0
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if math.log1p(mid) - mid > tail else (lo, mid)
-    return lo + hi  # 2 * midpoint
 
 
 def landmark_rows(slots: np.ndarray) -> np.ndarray:

@@ -8,7 +8,7 @@ accepted stereo observation of landmark ``L(id)``.
 Observations pass the EKF's gates (:meth:`StereoCamera.valid`: disparity and depth) and, for a
 landmark already in the graph, a predicted-reprojection check at the predicted pose of the frame
 (the point must lie in front of the camera and its reprojection error must pass a chi-square test,
-``ISAM2Config.reprojection_chi2``). A new
+``ISAM2Config.reprojection_probability``). A new
 landmark is triangulated from the predicted pose of its first accepted sighting.
 
 The iSAM2 smoother never aborts: GTSAM raises ``RuntimeError`` for indeterminate systems (and, with
@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+from core import chi2
 from core.camera import StereoCamera
 from core.estimation import Estimate, Frame, NoiseModel, motion_increment
 from smoothers import graph as G
@@ -73,8 +74,9 @@ class ISAM2Config:
     huber_k: float | None = 2.8
     # Predicted-reprojection check for an existing landmark: squared Mahalanobis distance of
     # z - z_hat with S = H_m P_m H_m^T + H_x W H_x^T + s^2 I (P_m: its triangulation covariance,
-    # W: this step's process noise), against the chi-square(4) 99.9% quantile. None = no check.
-    reprojection_chi2: float | None = 18.47
+    # W: this step's process noise), against the chi-square(4) quantile of this probability (the EKF's
+    # gate, EKFConfig.chi2_probability, has the same form). None = no check.
+    reprojection_probability: float | None = 0.999
     # ... but never reject an observation that reprojects within this many pixels (every coordinate):
     # the chi-square test alone rejects a third of the real observations of 03.npz, whose errors
     # exceed the 1 px model; the Huber kernel handles those, the gate is for gross errors.
@@ -104,8 +106,10 @@ class ISAM2Config:
             raise ValueError(f"batch_method must be 'lm' or 'dogleg', got {self.batch_method!r}")
         if self.fixed_lag is not None and not (isinstance(self.fixed_lag, int) and self.fixed_lag >= 2):
             raise ValueError(f"fixed_lag must be at least 2 frames (or None), got {self.fixed_lag!r}")
-        for name in ("huber_k", "reprojection_chi2", "relinearize_landmark_m"):
+        for name in ("huber_k", "relinearize_landmark_m"):
             positive_or_none(name)
+        if self.reprojection_probability is not None:
+            chi2.quantile(self.reprojection_probability, 4)  # validates the range
         if self.relinearize_threshold < 0 or self.reprojection_floor_px < 0 or self.min_depth < 0:
             raise ValueError("relinearize_threshold, reprojection_floor_px and min_depth must be >= 0")
         if min(self.relinearize_skip, self.marginalize_every, self.max_recovery_attempts, self.batch_max_iterations) < 1:
@@ -132,6 +136,8 @@ class _GraphFrontEnd:
         self.camera, self.noise, self.config = camera, noise, config
         self.world_T_imu0 = np.asarray(world_T_imu0, dtype=float).copy()
         self.stereo = G.StereoFactory(camera, noise.pixel_sigma, config.huber_k)
+        p = config.reprojection_probability
+        self._reprojection_gate = None if p is None else chi2.quantile(p, 4)
         self.stats = {name: 0 for name in _COUNTERS}
         self._k = -1
         self._landmarks: dict[int, int] = {}  # live landmark id -> frame of its latest accepted sighting
@@ -205,13 +211,13 @@ class _GraphFrontEnd:
                 in_front = q[:, 2] > self.config.min_depth
                 self.stats["behind_camera"] += int(np.count_nonzero(~in_front))
                 accept = in_front.copy()
-                if self.config.reprojection_chi2 is not None and np.any(in_front):
+                if self._reprojection_gate is not None and np.any(in_front):
                     d2 = np.full(rows.size, np.inf)
                     d2[in_front] = self._reprojection_d2(pose, m[in_front], z[rows[in_front]],
                                                          [int(ids[r]) for r in rows[in_front]], frame.tau)
                     with np.errstate(divide="ignore", invalid="ignore"):
                         px = np.max(np.abs(self.camera.project_camera(q) - z[rows]), axis=1)
-                    far = in_front & ~(d2 <= self.config.reprojection_chi2) & ~(px <= self.config.reprojection_floor_px)
+                    far = in_front & ~(d2 <= self._reprojection_gate) & ~(px <= self.config.reprojection_floor_px)
                     self.stats["gated_reprojection"] += int(np.count_nonzero(far))
                     accept &= ~far
                 for r in rows[accept]:
@@ -231,7 +237,7 @@ class _GraphFrontEnd:
         self._commit(k, motion, stereo, values, new_ids)
 
     def _reprojection_d2(self, pose, m, z, lids, tau) -> np.ndarray:
-        """``r^T S^-1 r`` for ``r = z - z_hat`` at the predicted pose (see ``reprojection_chi2``)."""
+        """``r^T S^-1 r`` for ``r = z - z_hat`` at the predicted pose (see ``reprojection_probability``)."""
         z_hat, Hx, Hm = self.camera.jacobians(pose, m)
         P = np.array([self._lm_cov[lid] for lid in lids])
         W = self.noise.W(max(float(tau), 0.0))

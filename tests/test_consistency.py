@@ -109,5 +109,5 @@ def test_monte_carlo_cli(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "mean ANEES" in text and "standard" in text and "fej" in text
     assert (out / "anees.png").is_file() and "data:image/png;base64," in (out / "report.html").read_text()
-    lo, hi = consistency.metrics.anees_bounds(6, 3)
+    lo, hi = consistency.chi2.mean_bounds(6, 3)
     assert f"[{lo:.2f}, {hi:.2f}]" in (out / "report.md").read_text()

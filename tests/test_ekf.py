@@ -142,9 +142,9 @@ def test_lower_triangular_solve():
     assert np.allclose(L @ upd.solve_lower(L, B), B, atol=1e-12)
 
 
-def test_chi2_quantile_4dof():
-    assert upd.chi2_quantile_4dof(0.95) == pytest.approx(9.487729036781154, rel=1e-12)
-    assert upd.chi2_quantile_4dof(0.999) == pytest.approx(18.46682695290317, rel=1e-12)
+def test_chi2_gate():
+    assert EKFConfig(chi2_probability=0.95).chi2_gate == pytest.approx(9.487729036781154, rel=1e-12)
+    assert EKFConfig(chi2_probability=None).chi2_gate == np.inf
     with pytest.raises(ValueError):
         EKFConfig(chi2_probability=1.0)
 

@@ -65,12 +65,3 @@ def test_d2_is_chi_square():
     d2 = metrics.pose_d2(est, np.tile(P, (n, 1, 1)), ref)
     assert abs(d2.mean() - 6.0) < 0.3
 
-
-def test_chi_square_bounds():
-    # DESIGN.md: dof 6, N = 25 -> [4.72, 7.43]
-    lo, hi = metrics.anees_bounds(6, 25)
-    assert (round(lo, 2), round(hi, 2)) == (4.72, 7.43)
-    # against tabulated quantiles: chi2(4) 99% = 13.277, chi2(6) 95% = 12.592, chi2(3) 99.73% ~ 14.16
-    assert abs(metrics.chi2_quantile(0.99, 4) - 13.277) < 0.05
-    assert abs(metrics.chi2_quantile(0.95, 6) - 12.592) < 0.03
-    assert abs(metrics.normal_quantile(0.975) - 1.959964) < 1e-6
