@@ -74,7 +74,20 @@ def run(dataset: Dataset, backend: str, config: RunConfig, progress: bool | None
     else:
         estimate = estimator.result()
     runtime = time.perf_counter() - start
+    warn_if_gated(dataset.name, backend, estimate.stats)
     return RunResult(backend, estimate, seconds, runtime, peak_rss_mb(), failures)
+
+
+GATED_WARNING = 0.2  # fraction of observations rejected by an outlier gate that suggests a wrong noise model
+
+
+def warn_if_gated(name: str, backend: str, stats: dict) -> None:
+    """One warning when an outlier gate rejects a large share of the observations (a too-tight noise model)."""
+    gated = stats.get("gated_chi2", 0) + stats.get("gated_reprojection", 0)
+    total = stats.get("observations", 0)
+    if total and gated / total > GATED_WARNING:
+        log.warning("%s %s: the outlier gate rejected %.0f%% of the observations; the noise model looks too tight "
+                    "for this data (the course files want --preset real)", name, backend, 100 * gated / total)
 
 
 def frame_ms(seconds: np.ndarray) -> dict:

@@ -95,3 +95,15 @@ def test_backends_run_to_the_end_with_bounded_error(fault):
         obs = ds.observations
         lengths = np.bincount(obs.landmark_ids)
         assert lengths.max() >= 0.8 * ds.num_frames  # a track over most of the drive
+
+
+def test_a_too_tight_noise_model_is_reported(caplog):
+    ds = drive()
+    tight = replace(CFG, noise=replace(CFG.noise, pixel_sigma=0.05))  # the drive has 1 px of noise
+    with caplog.at_level("WARNING", logger="vislam"):
+        runner.run(ds, "ekf", tight)
+    assert "noise model looks too tight" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="vislam"):
+        runner.run(ds, "ekf", CFG)
+    assert "too tight" not in caplog.text
