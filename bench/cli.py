@@ -28,14 +28,6 @@ def frame_range(text: str) -> tuple[int, int]:
     return start, stop
 
 
-def load_selected(spec, args, feature_stride: int | None = None):
-    """A dataset with the selection flags of ``args`` applied."""
-    from core import datasets
-
-    return datasets.load(spec, feature_stride=args.feature_stride if feature_stride is None else feature_stride,
-                         max_frames=args.max_frames, frame_range=args.frame_range)
-
-
 def _config(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, default=None, metavar="FILE", help="TOML overrides ([noise], [ekf], [isam2])")
     parser.add_argument("--preset", default="default", help="base configuration: default (tuned on synthetic data), real or course")
@@ -145,7 +137,7 @@ def cmd_run(args) -> int:
 
     cfg = config.load(args.config, args.preset)
     cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, mode=args.mode))
-    dataset = load_selected(args.data, args)
+    dataset = runner.load_selected(args.data, args)
     marginal_ids = None
     if args.marginals and args.backend in ("isam2", "batch"):
         marginal_ids = np.unique(dataset.observations.landmark_ids)

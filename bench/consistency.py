@@ -46,14 +46,12 @@ class ConsistencyReport:
 
 def compare(ekf: Estimate, smoother: Estimate) -> ConsistencyReport:
     """EKF (with covariances) against the smoother's online estimate."""
-    d2 = metrics.pose_d2(ekf.world_T_imu, ekf.pose_cov, smoother.world_T_imu)
-    common, ie, js = metrics.common_landmarks(ekf.landmark_ids, smoother.landmark_ids)
-    lm_d2 = metrics.landmark_d2(ekf.landmarks[ie], ekf.landmark_cov[ie], smoother.landmarks[js])
-    diff = ekf.world_T_imu[:, :3, 3] - smoother.world_T_imu[:, :3, 3]
+    diff = metrics.ekf_vs_smoother(ekf, smoother)
+    d2, lm_d2, common = diff.pose_d2, diff.landmark_d2, diff.landmark_ids
     report = ConsistencyReport(
         d2_median=float(np.median(d2)), d2_p95=float(np.percentile(d2, 95)),
         landmark_fraction=float(np.mean(lm_d2 <= 9.0)) if common.size else 0.0,
-        traj_rmse_m=float(np.sqrt(np.mean(np.sum(diff**2, axis=1)))),
+        traj_rmse_m=float(np.sqrt(np.mean(diff.position**2))),
         travelled_m=float(metrics.travelled(smoother.world_T_imu)[-1]),
     )
     worst = int(np.argmax(d2))

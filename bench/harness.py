@@ -46,27 +46,24 @@ def run_all(loaded: dict[str, Dataset], cfg, jobs: int) -> dict[str, dict[str, r
     return results
 
 
-def comparison(dataset: Dataset, ekf: runner.RunResult, sm: runner.RunResult) -> tuple[dict, dict]:
+def comparison(ekf: runner.RunResult, sm: runner.RunResult) -> tuple[dict, metrics.Differences]:
     """EKF against the smoother's online estimate: trajectory, per-pose d2, map on common ids."""
     e, s = ekf.estimate, sm.estimate
-    diff = np.linalg.norm(e.world_T_imu[:, :3, 3] - s.world_T_imu[:, :3, 3], axis=1)
-    d2 = metrics.pose_d2(e.world_T_imu, e.pose_cov, s.world_T_imu)
-    common, ie, js = metrics.common_landmarks(e.landmark_ids, s.landmark_ids)
-    dist = np.linalg.norm(e.landmarks[ie] - s.landmarks[js], axis=1)
-    lm_d2 = metrics.landmark_d2(e.landmarks[ie], e.landmark_cov[ie], s.landmarks[js]) if common.size else np.zeros(0)
+    diff = metrics.ekf_vs_smoother(e, s)
     smoothed = s.smoothed_world_T_imu if s.smoothed_world_T_imu is not None else s.world_T_imu
+    lm_d2, dist = diff.landmark_d2, diff.landmark_distance
     out = {
-        "traj_rmse_m": float(np.sqrt(np.mean(diff**2))),
-        "traj_max_m": float(diff.max()),
+        "traj_rmse_m": float(np.sqrt(np.mean(diff.position**2))),
+        "traj_max_m": float(diff.position.max()),
         "traj_rmse_vs_smoothed_m": float(np.sqrt(np.mean(np.sum((e.world_T_imu[:, :3, 3] - smoothed[:, :3, 3]) ** 2, 1)))),
         "landmark_median_m": float(np.median(dist)) if dist.size else None,
         "landmark_within_3sigma": float(np.mean(lm_d2 <= 9.0)) if lm_d2.size else None,
         "landmark_d2_median": float(np.median(lm_d2)) if lm_d2.size else None,
-        "common_landmarks": int(common.size),
-        "d2_median": float(np.median(d2)),
-        "d2_p95": float(np.percentile(d2, 95)),
+        "common_landmarks": int(diff.landmark_ids.size),
+        "d2_median": float(np.median(diff.pose_d2)),
+        "d2_p95": float(np.percentile(diff.pose_d2, 95)),
     }
-    return out, {"d2": d2, "landmark_distance": dist}
+    return out, diff
 
 
 def backend_metrics(dataset: Dataset, result: runner.RunResult) -> dict:
@@ -97,7 +94,7 @@ def backend_metrics(dataset: Dataset, result: runner.RunResult) -> dict:
     return out
 
 
-def figures(stage: Path, dataset: Dataset, results: dict[str, runner.RunResult], series: dict) -> list[tuple[str, str]]:
+def figures(stage: Path, dataset: Dataset, results: dict[str, runner.RunResult], series: metrics.Differences) -> list[tuple[str, str]]:
     """The PNGs of one dataset; returns (file name, caption) pairs."""
     name, t = dataset.name, dataset.timestamps - dataset.timestamps[0]
     ekf, sm = results["ekf"].estimate, results["isam2"].estimate
@@ -134,19 +131,19 @@ def figures(stage: Path, dataset: Dataset, results: dict[str, runner.RunResult],
     save(fig, "runtime", "Per-frame processing time (log scale) and cumulative time against real time.")
 
     fig, ax = plt.subplots(figsize=(7.5, 4))
-    plots.landmark_histogram(ax, series["landmark_distance"])
+    plots.landmark_histogram(ax, series.landmark_distance)
     save(fig, "landmarks", "Histogram of the EKF − iSAM2 landmark distance on common ids.")
 
     fig, ax = plt.subplots(figsize=(7.5, 4))
     lo, hi = chi2.quantile(0.025, D2_DOF), chi2.quantile(0.975, D2_DOF)
-    plots.d2_over_time(ax, t, series["d2"], lo, hi, D2_DOF)
+    plots.d2_over_time(ax, t, series.pose_d2, lo, hi, D2_DOF)
     save(fig, "d2", "Per-pose d² of the EKF against iSAM2's online estimate with the χ²(6) 95% band.")
     return out
 
 
-def dataset_metrics(dataset: Dataset, results: dict[str, runner.RunResult]) -> tuple[dict, dict]:
+def dataset_metrics(dataset: Dataset, results: dict[str, runner.RunResult]) -> tuple[dict, metrics.Differences]:
     stats = dataset.statistics()
-    comp, series = comparison(dataset, results["ekf"], results["isam2"])
+    comp, series = comparison(results["ekf"], results["isam2"])
     return {
         "frames": stats["frames"], "landmarks": stats["landmarks"], "observations": stats["observations"],
         "duration_s": stats["duration_s"], "release": stats["release"], "ground_truth": dataset.gt_kind,
@@ -167,9 +164,7 @@ def main(args) -> int:
         strides = {s: k if args.feature_stride == 1 else args.feature_stride for s, k in DEFAULT_DATA.items()}
     if args.jobs < 1:
         raise datasets.DatasetError(f"--jobs must be >= 1, got {args.jobs}")
-    from bench.cli import load_selected
-
-    loaded = {s: load_selected(s, args, feature_stride=k) for s, k in strides.items()}
+    loaded = {s: runner.load_selected(s, args, feature_stride=k) for s, k in strides.items()}
     names = [d.name for d in loaded.values()]
     if len(set(names)) != len(names):
         raise datasets.DatasetError(f"two datasets share a name ({', '.join(names)}): rename one")

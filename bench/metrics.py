@@ -11,6 +11,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from core import se3
@@ -105,3 +107,25 @@ def common_landmarks(ids_a: np.ndarray, ids_b: np.ndarray) -> tuple[np.ndarray, 
     """Ids present in both and their row indices in each."""
     return np.intersect1d(ids_a, ids_b, return_indices=True)
 
+
+@dataclass(frozen=True)
+class Differences:
+    """The EKF against the smoother's online estimate, per pose and per common landmark."""
+
+    pose_d2: np.ndarray  # (T,) e^T P_ekf^-1 e, e = log(T_sm^-1 T_ekf)
+    position: np.ndarray  # (T,) |p_ekf - p_sm|, m
+    landmark_ids: np.ndarray  # (L,) ids both have
+    landmark_distance: np.ndarray  # (L,) |m_ekf - m_sm|, m
+    landmark_d2: np.ndarray  # (L,) with the EKF's 3x3 covariance
+
+
+def ekf_vs_smoother(ekf, smoother) -> Differences:
+    """`Differences` of two `core.estimation.Estimate` on the same frames (the EKF's with covariances)."""
+    common, ie, js = common_landmarks(ekf.landmark_ids, smoother.landmark_ids)
+    return Differences(
+        pose_d2=pose_d2(ekf.world_T_imu, ekf.pose_cov, smoother.world_T_imu),
+        position=np.linalg.norm(ekf.world_T_imu[:, :3, 3] - smoother.world_T_imu[:, :3, 3], axis=1),
+        landmark_ids=common,
+        landmark_distance=np.linalg.norm(ekf.landmarks[ie] - smoother.landmarks[js], axis=1),
+        landmark_d2=landmark_d2(ekf.landmarks[ie], ekf.landmark_cov[ie], smoother.landmarks[js]),
+    )

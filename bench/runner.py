@@ -17,6 +17,7 @@ from tqdm import tqdm
 
 from bench import files
 from bench.config import RunConfig, as_dict, to_toml
+from core import datasets
 from core.datasets import Dataset
 from core.estimation import Estimate, frames
 from filters.ekf import EKF
@@ -43,6 +44,12 @@ class RunResult:
     peak_rss_mb: float
     frame_failures: int = 0
     summary: dict = field(default_factory=dict)
+
+
+def load_selected(spec, args, feature_stride: int | None = None):
+    """A dataset with the selection flags of ``args`` applied."""
+    return datasets.load(spec, feature_stride=args.feature_stride if feature_stride is None else feature_stride,
+                         max_frames=args.max_frames, frame_range=args.frame_range)
 
 
 def peak_rss_mb() -> float:
