@@ -1,7 +1,7 @@
 """Benchmarks of the SE(3) EKF (not tests): a real file's wall time and peak RSS, synthetic accuracy.
 
-    python bench/bench_ekf.py real ../shared/data/03.npz [--noise course] [--threads 1] [--fej]
-    python bench/bench_ekf.py synthetic [--seeds 0 1 2 3] [--fej]
+    python bench/bench_ekf.py real ../shared/data/03.npz [--noise course] [--threads 1] [--linearisation invariant]
+    python bench/bench_ekf.py synthetic [--seeds 0 1 2 3] [--linearisation fej]
 
 ``real`` runs full SLAM on every feature and prints one JSON line: load and filter wall time, peak
 RSS (``getrusage``, the whole process) and the filter's counters. ``synthetic`` runs dead reckoning,
@@ -26,7 +26,8 @@ def main() -> None:
     parser.add_argument("--noise", choices=["default", "course"], default="default")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3])
     parser.add_argument("--frames", type=int, default=400)
-    parser.add_argument("--fej", action="store_true", help="first-estimates Jacobians (EKFConfig.fej)")
+    parser.add_argument("--linearisation", choices=["standard", "fej", "invariant"], default="standard",
+                        help="EKFConfig.linearisation")
     parser.add_argument("--threads", default="1", help="BLAS threads (the matrices are small: threads only contend)")
     args = parser.parse_args()
     os.environ["OPENBLAS_NUM_THREADS"] = os.environ["OMP_NUM_THREADS"] = args.threads  # before numpy loads
@@ -34,14 +35,14 @@ def main() -> None:
     (real if args.what == "real" else synthetic_runs)(args)
 
 
-def noise_model(name: str, fej: bool = False):
+def noise_model(name: str, linearisation: str = "standard"):
     from core.estimation import NoiseModel
     from filters.ekf import EKFConfig
 
     if name == "course":  # write-up values: per step at 10 Hz -> per second x10; pixel variance 100
         return (NoiseModel(process_noise=(1.0, 0.1, 0.1, 1e-4, 1e-4, 1e-3), pixel_sigma=10.0, prior_sigma=(1e-3**0.5,) * 6),
-                EKFConfig(landmark_init="constant", landmark_init_var=5e-3, fej=fej))
-    return NoiseModel(), EKFConfig(fej=fej)
+                EKFConfig(landmark_init="constant", landmark_init_var=5e-3, linearisation=linearisation))
+    return NoiseModel(), EKFConfig(linearisation=linearisation)
 
 
 def run(dataset, noise, config):
@@ -64,11 +65,11 @@ def real(args) -> None:
     t0 = time.perf_counter()
     dataset = datasets.load(args.path)
     t1 = time.perf_counter()
-    noise, config = noise_model(args.noise, args.fej)
+    noise, config = noise_model(args.noise, args.linearisation)
     est = run(dataset, noise, config)
     t2 = time.perf_counter()
     print(json.dumps({
-        "data": Path(args.path).name, "noise": args.noise, "fej": args.fej, "frames": dataset.num_frames,
+        "data": Path(args.path).name, "noise": args.noise, "linearisation": args.linearisation, "frames": dataset.num_frames,
         "landmarks_in_file": dataset.num_landmarks, "load_s": round(t1 - t0, 3), "filter_s": round(t2 - t1, 3),
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
         "max_state_dim": int(est.per_frame["state_dim"].max()),
@@ -83,7 +84,7 @@ def synthetic_runs(args) -> None:
     from core.datasets import synthetic
     from filters.ekf import EKFConfig
 
-    noise, config = noise_model(args.noise, args.fej)
+    noise, config = noise_model(args.noise, args.linearisation)
     for outliers in (0.0, 0.03):
         for seed in args.seeds:
             data = synthetic.generate(synthetic.preset("default", seed=seed, frames=args.frames, outlier_fraction=outliers))

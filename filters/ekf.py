@@ -13,13 +13,13 @@ those of the joint EKF that keeps every landmark; a retired landmark keeps its e
 (the joint EKF would still move it through its correlation with the pose). A retired id that is seen
 again is re-initialised as a new landmark and counted.
 
-First-estimates Jacobians (``EKFConfig.fej``, SLAM only; Huang, Mourikis & Roumeliotis, "Observability-based
-rules for designing consistent EKF SLAM estimators", IJRR 2010). A global transform ``T -> G T``,
+First-estimates Jacobians (``EKFConfig(linearisation="fej")``, SLAM only; Huang, Mourikis & Roumeliotis,
+"Observability-based rules for designing consistent EKF SLAM estimators", IJRR 2010). A global transform ``T -> G T``,
 ``m -> G m`` (``G = exp(g^)``) leaves every measurement unchanged, so its direction in the state,
 ``N = [Ad(mu^-1); [I, -m_j^] per landmark] g``, is unobservable: ``h(G T, G m) = h(T, m)`` gives
 ``H_pose Ad(mu^-1) + H_m [I, -m^] = 0`` when H and N are evaluated at the same ``(mu, m)``. The standard
 filter evaluates H at means that move from frame to frame, so N leaves the nullspace of H and the filter
-gains information along it (overconfidence). With ``fej``:
+gains information along it (overconfidence). With FEJ:
 
 - ``H_pose``, ``H_m`` at the predicted pose (as always) and the landmark's *first estimate* (its mean at
   initialisation); the residual stays ``z - h(mu, m)`` at the current mean.
@@ -32,6 +32,11 @@ gains information along it (overconfidence). With ``fej``:
   the new rows of N at the first estimate ``m``.
 
 With ``landmark_init="constant"`` (``Hx = 0``) the landmark prior itself is information on G.
+
+Invariant error (``linearisation="invariant"``, SLAM only; :mod:`filters.invariant`): the error of the
+whole state is taken on SE_{K+1}(3), ``X = exp(xi^) X_hat``. Its unobservable directions are constant
+and its error transition is the identity, so the nullspace holds with every Jacobian at the current
+estimate. Outputs stay in the course's right perturbation.
 """
 
 from __future__ import annotations
@@ -44,10 +49,12 @@ from core import chi2, se3
 from core.camera import StereoCamera
 from core.estimation import Estimate, Frame, NoiseModel
 from filters import ekf_update as upd
+from filters import invariant
 from filters.prediction import motion
 
 MODES = ("deadreckon", "mapping", "slam")
 LANDMARK_INITS = ("triangulation", "constant")
+LINEARISATIONS = ("standard", "fej", "invariant")
 STAT_KEYS = ("observations", "observations_used", "gated_disparity_depth", "gated_chi2", "behind_camera",
              "landmarks_initialised", "landmarks_reinitialised", "landmarks_retired", "numerical_failures")
 _UNSEEN, _ACTIVE, _RETIRED = 0, 1, 2
@@ -70,9 +77,13 @@ class EKFConfig:
     - ``min_predicted_depth``: m; an observation whose landmark is predicted at a smaller depth in the
       left camera (behind it, or so close that the Jacobian blows up) is never used (``behind_camera``).
     - ``joseph``: Joseph-form covariance update instead of ``P - K S K^T`` (both symmetrised).
-    - ``fej``: first-estimates Jacobians (module docstring), which keep the global transform unobservable;
-      SLAM mode only, ignored otherwise. It helps only when first estimates are good: on the synthetic
-      drives with landmarks to 60 m (1 px ~ 16% depth there) it raises the NEES; with a 15 m depth gate it lowers it.
+    - ``linearisation`` (SLAM mode only, ignored otherwise; module docstring): ``"standard"`` (the course's
+      EKF, Jacobians at the current means), ``"fej"`` (first-estimates Jacobians) or ``"invariant"`` (the
+      right-invariant error). Both alternatives keep the global transform unobservable, which the standard
+      EKF does not (it becomes overconfident on long drives). FEJ helps only when first estimates are good:
+      on the 400-frame synthetic drives (N = 25, matched noise) the ANEES is 30.7 / 5.6 / 5.6 (standard /
+      fej / invariant) with landmarks within 20 m and 57 / 236 / 8.8 with landmarks to 60 m, against
+      the bounds [4.72, 7.43].
     """
 
     mode: str = "slam"
@@ -82,11 +93,13 @@ class EKFConfig:
     retire_after: int | None = 3
     min_predicted_depth: float = 0.1
     joseph: bool = False
-    fej: bool = False
+    linearisation: str = "standard"
 
     def __post_init__(self):
         if self.mode not in MODES:
             raise ValueError(f"EKF mode must be one of {MODES}, got {self.mode!r}")
+        if self.linearisation not in LINEARISATIONS:
+            raise ValueError(f"linearisation must be one of {LINEARISATIONS}, got {self.linearisation!r}")
         if self.landmark_init not in LANDMARK_INITS:
             raise ValueError(f"landmark_init must be one of {LANDMARK_INITS}, got {self.landmark_init!r}")
         if not self.landmark_init_var > 0:
@@ -117,9 +130,11 @@ class EKF:
         self.camera, self.noise, self.config = camera, noise, config
         self._pixel_var = float(noise.pixel_sigma) ** 2
         self._gate = config.chi2_gate
-        self._fej = config.fej and config.mode == "slam"
+        slam = config.mode == "slam"
+        self._fej = slam and config.linearisation == "fej"
+        self._invariant = slam and config.linearisation == "invariant"
         self.mu = np.asarray(world_T_imu0, dtype=float).copy()
-        self.P = noise.prior_covariance
+        self.P = invariant.pose_from_right(self.mu, noise.prior_covariance) if self._invariant else noise.prior_covariance
         self._active = np.zeros(0, dtype=np.int64)  # active landmark ids, in state order (SLAM)
         self._status = np.zeros(0, dtype=np.int8)  # by id: unseen / active / retired
         self._last_seen = np.zeros(0, dtype=np.int64)
@@ -140,15 +155,23 @@ class EKF:
             ids = np.asarray(frame.landmark_ids, dtype=np.int64)
             nis, dof = self._observe(frame.k, ids, np.asarray(frame.pixels, dtype=float))
         self._poses.append(self.mu.copy())
-        self._pose_covs.append(self.P[:6, :6].copy())
+        pose_cov = self.P[:6, :6]
+        self._pose_covs.append(invariant.pose_to_right(self.mu, pose_cov) if self._invariant else pose_cov.copy())
         self._nis.append(nis)
         self._nis_dof.append(dof)
         self._state_dim.append(len(self.P))
 
     def _predict(self, u: np.ndarray, tau: float) -> None:
-        """``Sigma <- F Sigma F^T + W`` with ``F = diag(A, I)``: only the pose rows and columns change."""
+        """``Sigma <- F Sigma F^T + W`` with ``F = diag(A, I)``: only the pose rows and columns change.
+        Invariant error: ``Sigma <- Sigma + G W G^T``, ``G = Ad_{X_hat}`` on the pose noise (every row changes)."""
         self.mu, A = motion(self.mu, u, tau)
         P = self.P
+        if self._invariant:
+            G = invariant.noise_jacobian(self.mu, self._mean[self._active])
+            GW = G @ self.noise.W(tau)
+            P += GW @ G.T
+            self.P = 0.5 * (P + P.T)
+            return
         upd.transform_pose(P, A)
         P[:6, :6] += self.noise.W(tau)
         P[:6, :6] = 0.5 * (P[:6, :6] + P[:6, :6].T)
@@ -179,7 +202,10 @@ class EKF:
         if not len(ids):
             return 0.0, 0
         m = self._mean[ids]
-        z_hat, H_pose, H_landmark = self.camera.jacobians(self.mu, self._first[ids] if self._fej else m)
+        if self._invariant:
+            z_hat, H_pose, H_landmark = invariant.jacobians(self.camera, self.mu, m)
+        else:
+            z_hat, H_pose, H_landmark = self.camera.jacobians(self.mu, self._first[ids] if self._fej else m)
         if self._fej:  # Jacobians at the first estimates, the residual at the current mean
             z_hat = self.camera.project(self.mu, m)
         r = z - z_hat
@@ -202,8 +228,11 @@ class EKF:
                                       self._pixel_var, self.config.joseph)
         if not (np.all(np.isfinite(dx)) and np.all(np.isfinite(P))):
             raise np.linalg.LinAlgError("non-finite EKF update")
-        self.mu = self.mu @ se3.exp(dx[:6])
-        self._mean[self._active] += dx[6:].reshape(-1, 3)
+        if self._invariant:
+            self.mu, self._mean[self._active] = invariant.correct(self.mu, self._mean[self._active], dx)
+        else:
+            self.mu = self.mu @ se3.exp(dx[:6])
+            self._mean[self._active] += dx[6:].reshape(-1, 3)
         if self._fej:  # into the tangent at the new mean, nullspace-preserving (module docstring)
             upd.transform_pose(P, se3.adjoint(se3.exp(-dx[:6])))
         self.P = P
@@ -230,6 +259,8 @@ class EKF:
         n = len(ids)
         if self.config.landmark_init == "constant":
             pixel_cov, Hx = np.broadcast_to(self.config.landmark_init_var * np.eye(3), (n, 3, 3)), np.zeros((n, 3, 6))
+        elif self._invariant:
+            Hx = invariant.initialisation_jacobian(n)
         if self.config.mode == "slam":
             self.P = upd.augment(self.P, Hx, pixel_cov)
             self._slot[ids] = len(self._active) + np.arange(n)
@@ -260,7 +291,10 @@ class EKF:
     # --- bookkeeping ------------------------------------------------------------------------------
 
     def _landmark_blocks(self, ids: np.ndarray) -> np.ndarray:
+        """Cartesian 3x3 covariances of active landmarks."""
         rows = upd.landmark_rows(self._slot[ids])
+        if self._invariant:
+            return invariant.landmark_covariances(self.P, rows, self._mean[ids])
         return self.P[rows[:, :, None], rows[:, None, :]]
 
     def _grow(self, size: int) -> None:

@@ -369,15 +369,31 @@ def test_landmark_initial_covariance():
         EKFConfig(landmark_init="prior")
 
 
-# --- first-estimates Jacobians ------------------------------------------------------------------
+# --- consistent linearisations: first-estimates Jacobians and the invariant error ----------------
+
+CONSISTENT = ("fej", "invariant")
 
 
-def nullspace_violations(data, fej: bool) -> np.ndarray:
+def initial_nullspace(linearisation: str, world_T_imu0: np.ndarray) -> np.ndarray:
+    """The global-transform directions in the filter's pose coordinates: ``Ad(mu_0^-1)`` for the right
+    error, ``I`` for the left (invariant) error."""
+    return np.eye(6) if linearisation == "invariant" else se3.adjoint(se3.inverse(world_T_imu0))
+
+
+def final_nullspace(ekf: EKF) -> np.ndarray:
+    """``N`` at the end of a run: FEJ ``[Ad(mu^-1); [I, -m_first^]]``, invariant ``[I_6; [I, 0]]``, per active landmark."""
+    n = len(ekf._active)
+    if ekf.config.linearisation == "invariant":
+        return np.vstack([np.eye(6), *np.broadcast_to(np.eye(3, 6), (n, 3, 6))])
+    return np.vstack([se3.adjoint(se3.inverse(ekf.mu)), *se3.odot(ekf._first[ekf._active])[:, :3]])
+
+
+def nullspace_violations(data, linearisation: str) -> np.ndarray:
     """``max |H N| / (max |H_pose| max |N|)`` per update, ``N`` the unobservable global-transform directions
-    carried through the filter's own linear maps: ``N_0 = Ad(mu_0^-1)``, ``N <- diag(A, I) N`` at every pose
-    transform, ``N <- [N; Hx N_pose]`` at every augmentation (no retirement, so no rows are dropped)."""
-    ekf = EKF(data.camera, data.initial_world_T_imu, NoiseModel(), EKFConfig(fej=fej, retire_after=None))
-    N, out = [se3.adjoint(se3.inverse(data.initial_world_T_imu))], []
+    carried through the filter's own linear maps: ``N <- diag(A, I) N`` at every pose transform,
+    ``N <- [N; Hx N_pose]`` at every augmentation (no retirement, so no rows are dropped)."""
+    ekf = EKF(data.camera, data.initial_world_T_imu, NoiseModel(), EKFConfig(linearisation=linearisation, retire_after=None))
+    N, out = [initial_nullspace(linearisation, data.initial_world_T_imu)], []
     transform_pose, augment, joint_update = upd.transform_pose, upd.augment, upd.joint_update
 
     def spy_transform(P, A):
@@ -399,54 +415,185 @@ def nullspace_violations(data, fej: bool) -> np.ndarray:
     return np.array(out)
 
 
-def test_fej_keeps_the_global_transform_in_the_nullspace(small_drive):
-    """With FEJ the stacked Jacobians of every frame annihilate the propagated nullspace (Huang et al. 2010);
-    the standard EKF's do not, which is how it gains information on the unobservable global transform."""
+@pytest.mark.parametrize("linearisation", CONSISTENT)
+def test_consistent_linearisations_keep_the_global_transform_in_the_nullspace(small_drive, linearisation):
+    """FEJ (Huang et al. 2010) and the invariant error: the stacked Jacobians of every frame annihilate the
+    propagated nullspace; the standard EKF's do not, which is how it gains information on the
+    unobservable global transform."""
     data = small_drive.select(max_frames=12)
-    fej, standard = nullspace_violations(data, True), nullspace_violations(data, False)
-    assert len(fej) == len(standard) == data.num_frames - 1  # every frame after the first updates
-    assert fej.max() < 1e-12
+    consistent, standard = nullspace_violations(data, linearisation), nullspace_violations(data, "standard")
+    assert len(consistent) == len(standard) == data.num_frames - 1  # every frame after the first updates
+    assert consistent.max() < 1e-12
     assert standard[1:].min() > 1e-4  # frame 1 still linearises at the first estimates
 
 
-def test_fej_estimates_do_not_depend_on_the_prior_along_the_nullspace(small_drive):
-    """Adding ``c N_0 N_0^T`` to the prior leaves the FEJ estimates unchanged and adds ``c N N^T`` to the
-    posterior, ``N = [Ad(mu^-1); [I, -m_first^]]``: the data carry no information on the global transform.
-    The standard EKF's estimates move (it takes information from the data where there is none)."""
+@pytest.mark.parametrize("linearisation", CONSISTENT)
+def test_estimates_do_not_depend_on_the_prior_along_the_nullspace(small_drive, linearisation):
+    """Adding ``c N_0 N_0^T`` to the prior leaves the estimates unchanged and adds ``c N N^T`` to the
+    posterior: the data carry no information on the global transform. The standard EKF's estimates
+    move (it takes information from the data where there is none)."""
     data = small_drive.select(max_frames=20)
-    N0 = se3.adjoint(se3.inverse(data.initial_world_T_imu))
     c = 1e-4
 
-    def pair(fej):
-        base = EKF(data.camera, data.initial_world_T_imu, NoiseModel(), EKFConfig(fej=fej))
-        wide = EKF(data.camera, data.initial_world_T_imu, NoiseModel(), EKFConfig(fej=fej))
+    def pair(lin):
+        base = EKF(data.camera, data.initial_world_T_imu, NoiseModel(), EKFConfig(linearisation=lin))
+        wide = EKF(data.camera, data.initial_world_T_imu, NoiseModel(), EKFConfig(linearisation=lin))
+        N0 = initial_nullspace(lin, data.initial_world_T_imu)
         wide.P = wide.P + c * N0 @ N0.T
         for f in frames(data):
             base.process(f)
             wide.process(f)
         return base, wide
 
-    base, wide = pair(True)
+    base, wide = pair(linearisation)
     assert np.abs(wide.mu - base.mu).max() < 1e-9 and np.abs(wide._mean - base._mean).max() < 1e-9
-    ids = base._active
-    N = np.vstack([se3.adjoint(se3.inverse(base.mu)), *se3.odot(base._first[ids])[:, :3]])
+    N = final_nullspace(base)
     assert np.abs(wide.P - base.P - c * N @ N.T).max() < 1e-5 * c
-    base, wide = pair(False)
+    base, wide = pair("standard")
     assert np.abs(wide.mu[:3, 3] - base.mu[:3, 3]).max() > 1e-4
 
 
-def test_fej_on_the_noise_free_drive_stays_on_the_truth(rigid_noise_free_drive):
+@pytest.mark.parametrize("linearisation", CONSISTENT)
+def test_consistent_linearisations_on_the_noise_free_drive_stay_on_the_truth(rigid_noise_free_drive, linearisation):
     data = rigid_noise_free_drive
     noise = NoiseModel(process_noise=(1e-10,) * 6, pixel_sigma=1e-3, prior_sigma=(1e-9,) * 6)
-    fej, standard = run(data, noise, fej=True), run(data, noise)
-    assert np.abs(fej.world_T_imu - data.gt_world_T_imu).max() < 1e-9
-    assert np.abs(fej.landmarks - data.gt_landmarks[fej.landmark_ids]).max() < 1e-9
-    assert np.abs(fej.world_T_imu - standard.world_T_imu).max() < 1e-9
-    assert fej.stats == standard.stats
+    est, standard = run(data, noise, linearisation=linearisation), run(data, noise)
+    assert np.abs(est.world_T_imu - data.gt_world_T_imu).max() < 1e-9
+    assert np.abs(est.landmarks - data.gt_landmarks[est.landmark_ids]).max() < 1e-9
+    assert np.abs(est.world_T_imu - standard.world_T_imu).max() < 1e-9
+    assert est.stats == standard.stats
 
 
-def test_fej_applies_to_slam_only(small_drive):
+@pytest.mark.parametrize("linearisation", CONSISTENT)
+def test_linearisation_applies_to_slam_only(small_drive, linearisation):
     data = small_drive.select(max_frames=30)
     for mode in ("mapping", "deadreckon"):
-        a, b = run(data, mode=mode), run(data, mode=mode, fej=True)
+        a, b = run(data, mode=mode), run(data, mode=mode, linearisation=linearisation)
         assert np.array_equal(a.world_T_imu, b.world_T_imu) and np.array_equal(a.landmarks, b.landmarks)
+    with pytest.raises(ValueError):
+        EKFConfig(linearisation="iterated")
+
+
+# --- the invariant error on SE_{K+1}(3), against a matrix-exponential series -----------------------
+
+
+def expm(A, terms=40):
+    out, term = np.eye(len(A)), np.eye(len(A))
+    for n in range(1, terms):
+        term = term @ A / n
+        out = out + term
+    return out
+
+
+def group_element(T, m):
+    """``X = [[R, p, m_1 .. m_K], [0, I]]`` in SE_{K+1}(3)."""
+    X = np.eye(4 + len(m))
+    X[:3, :3], X[:3, 3], X[:3, 4:] = T[:3, :3], T[:3, 3], np.asarray(m).T
+    return X
+
+
+def split(X):
+    T = np.eye(4)
+    T[:3, :4] = X[:3, :4]
+    return T, X[:3, 4:].T
+
+
+def algebra(xi, K):
+    """``xi^`` for ``xi = [rho_p; phi; rho_1 .. rho_K]``."""
+    A = np.zeros((4 + K, 4 + K))
+    A[:3, :3], A[:3, 3] = se3.skew(xi[3:6]), xi[:3]
+    A[:3, 4:] = xi[6:].reshape(K, 3).T
+    return A
+
+
+def left_perturbed(T, m, xi):
+    return split(expm(algebra(xi, len(m))) @ group_element(T, m))
+
+
+def random_state(rng, K=3):
+    T = se3.exp(np.concatenate([rng.normal(0, 2, 3), rng.normal(0, 0.3, 3)]))
+    s = np.column_stack([rng.uniform(-4, 4, K), rng.uniform(-2, 2, K), rng.uniform(6, 25, K)])  # ahead, optical frame
+    m = se3.transform_points(T @ camera.imu_T_cam, s)
+    return T, m
+
+
+def test_invariant_measurement_jacobians_match_numeric_left_perturbations():
+    from filters import invariant
+
+    rng = np.random.default_rng(3)
+    T, m = random_state(rng)
+    z, H_pose, H_landmark = invariant.jacobians(camera, T, m)
+    assert np.allclose(z, camera.project(T, m), atol=1e-9)
+    K, eps = len(m), 1e-6
+    for j in range(K):
+        numeric = np.zeros((4, 6 + 3 * K))
+        for i in range(6 + 3 * K):
+            d = np.zeros(6 + 3 * K)
+            d[i] = eps
+            numeric[:, i] = (camera.project(*left_perturbed(T, m, d))[j] - camera.project(*left_perturbed(T, m, -d))[j]) / (2 * eps)
+        expected = np.zeros_like(numeric)
+        expected[:, :6], expected[:, 6 + 3 * j : 9 + 3 * j] = H_pose[j], H_landmark[j]
+        assert np.allclose(numeric, expected, atol=1e-4 * np.abs(expected).max())
+    assert not H_pose[:, :, 3:].any()  # no rotation column: why N is constant
+
+
+def test_invariant_noise_jacobian_and_correction_match_the_group():
+    from filters import invariant
+
+    rng = np.random.default_rng(4)
+    T, m = random_state(rng)
+    K, X_hat, eps = len(m), group_element(T, m), 1e-6
+    G = invariant.noise_jacobian(T, m)
+    for i in range(6):  # body-frame pose noise T exp(w^), landmarks fixed: error E = X X_hat^-1 - I ~ (G w)^
+        w = np.zeros(6)
+        w[i] = eps
+        E = [group_element(T @ se3.exp(s * w), m) @ np.linalg.inv(X_hat) - np.eye(4 + K) for s in (1, -1)]
+        dE = (E[0] - E[1]) / (2 * eps)
+        numeric = np.concatenate([dE[:3, 3], se3.unskew(dE[:3, :3]), dE[:3, 4:].T.ravel()])
+        assert np.allclose(numeric, G[:, i], atol=1e-6)
+    dx = np.concatenate([rng.normal(0, 0.1, 6), rng.normal(0, 0.2, 3 * K)])
+    T_new, m_new = invariant.correct(T, m, dx)
+    T_ref, m_ref = left_perturbed(T, m, dx)
+    assert np.allclose(T_new, T_ref, atol=1e-12) and np.allclose(m_new, m_ref, atol=1e-12)
+
+
+def test_invariant_landmark_covariances_are_the_cartesian_ones():
+    """``Cov(m_j)`` from the joint covariance of ``(xi_pose, rho_j)`` by the numeric Jacobian of ``m(xi)``."""
+    from filters import invariant
+
+    rng = np.random.default_rng(5)
+    T, m = random_state(rng)
+    K = len(m)
+    B = rng.normal(size=(6 + 3 * K, 6 + 3 * K))
+    P = B @ B.T
+    rows = upd.landmark_rows(np.arange(K))
+    out = invariant.landmark_covariances(P, rows, m)
+    eps = 1e-6
+    J = np.zeros((K, 3, 6 + 3 * K))
+    for i in range(6 + 3 * K):
+        d = np.zeros(6 + 3 * K)
+        d[i] = eps
+        J[:, :, i] = (left_perturbed(T, m, d)[1] - left_perturbed(T, m, -d)[1]) / (2 * eps)
+    assert np.allclose(out, J @ P @ J.transpose(0, 2, 1), rtol=1e-6)
+
+
+def test_invariant_outputs_equal_the_standard_filter_where_both_are_exact():
+    """Prediction only, then a first sighting: both are exact linear maps of one Gaussian, so the right-
+    perturbation pose covariance and the landmarks' Cartesian covariances must agree."""
+    rng = np.random.default_rng(6)
+    noise = NoiseModel()
+    T0 = se3.exp(np.array([1.0, -2.0, 0.3, 0.05, -0.02, 0.8]))
+    filters_ = {lin: EKF(camera, T0, noise, EKFConfig(linearisation=lin)) for lin in ("standard", "invariant")}
+    for k in range(25):
+        f = frame(k, [], np.zeros((0, 4)), u=np.concatenate([rng.normal(8, 1, 1), rng.normal(0, 0.3, 5)]))
+        for ekf in filters_.values():
+            ekf.process(f)
+    mu = filters_["standard"].mu
+    z = camera.project(mu, se3.transform_points(mu @ camera.imu_T_cam, np.array([[1.0, 0.5, 10.0], [-2.0, 0.2, 14.0]])))
+    for ekf in filters_.values():
+        ekf.process(frame(25, [0, 1], z))
+    std, inv = (filters_[lin].result() for lin in ("standard", "invariant"))
+    assert np.allclose(inv.world_T_imu, std.world_T_imu, atol=1e-12)
+    assert np.allclose(inv.pose_cov, std.pose_cov, rtol=1e-9, atol=1e-15)
+    assert np.allclose(inv.landmarks, std.landmarks, atol=1e-12)
+    assert np.allclose(inv.landmark_cov, std.landmark_cov, rtol=1e-9, atol=1e-15)
