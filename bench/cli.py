@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from core.datasets import BUILTINS, LAYOUTS, DatasetError
+from filters.ekf import LINEARISATIONS
 
 EXIT_USER_ERROR = 2
 
@@ -28,9 +29,13 @@ def frame_range(text: str) -> tuple[int, int]:
     return start, stop
 
 
-def _config(parser: argparse.ArgumentParser) -> None:
+def _config(parser: argparse.ArgumentParser, linearisation: bool = True) -> None:
     parser.add_argument("--config", type=Path, default=None, metavar="FILE", help="TOML overrides ([noise], [ekf], [isam2])")
     parser.add_argument("--preset", default="default", help="base configuration: default (tuned on synthetic data), real or course")
+    if linearisation:
+        parser.add_argument("--linearisation", default=None, choices=LINEARISATIONS,
+                            help="EKF SLAM linearisation (sets ekf.linearisation): the course's standard EKF, "
+                                 "first-estimates Jacobians or the invariant error; the last two keep it consistent")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -73,8 +78,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the generator's drive (default synthetic, 400 frames)")
     p.add_argument("--runs", type=int, default=25, metavar="N")
     p.add_argument("--jobs", type=int, default=1, metavar="J")
+    p.add_argument("--landmark-range", type=float, default=None, metavar="M",
+                   help="landmarks are seen up to M m (default 60, the built-in drive's)")
     p.add_argument("--out", type=Path, default=Path("results/consistency"), metavar="DIR")
-    _config(p)
+    _config(p, linearisation=False)  # every linearisation is run
     return parser
 
 
@@ -126,7 +133,7 @@ def cmd_synth(args) -> int:
 def cmd_dump_config(args) -> int:
     from bench import config
 
-    print(config.to_toml(config.load(args.config, args.preset)), end="")
+    print(config.to_toml(config.from_args(args)), end="")
     return 0
 
 
@@ -135,7 +142,7 @@ def cmd_run(args) -> int:
 
     from bench import config, runner
 
-    cfg = config.load(args.config, args.preset)
+    cfg = config.from_args(args)
     cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, mode=args.mode))
     dataset = runner.load_selected(args.data, args)
     marginal_ids = None
@@ -160,9 +167,11 @@ def cmd_consistency(args) -> int:
 
     if args.runs < 2 or args.jobs < 1:
         raise DatasetError("--runs must be >= 2 and --jobs >= 1")
-    cfg = config.load(args.config, args.preset)
+    if args.landmark_range is not None and not args.landmark_range > 1.0:
+        raise DatasetError(f"--landmark-range must be above 1 m, got {args.landmark_range}")
+    cfg = config.from_args(args)
     frames = 120 if args.data == "synthetic-small" else None
-    mc = consistency.monte_carlo(cfg, args.runs, args.jobs, frames, consistency.VARIANTS)
+    mc = consistency.monte_carlo(cfg, args.runs, args.jobs, frames, consistency.VARIANTS, args.landmark_range)
     with StagedDir(args.out) as stage:
         consistency.write_report(stage, mc)
     lo, hi = mc["bounds"]

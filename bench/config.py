@@ -106,6 +106,15 @@ def load(path: Path | None = None, preset: str = "default") -> RunConfig:
     return config
 
 
+def from_args(args) -> RunConfig:
+    """The config of a command: ``--preset``, then ``--config`` TOML, then the EKF flags it has."""
+    config = load(args.config, args.preset)
+    linearisation = getattr(args, "linearisation", None)
+    if linearisation is not None:
+        config = dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, linearisation=linearisation))
+    return config
+
+
 def _toml_value(v) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"

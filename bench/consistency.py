@@ -4,7 +4,7 @@
 (median <= 1, 95th percentile <= chi2(6) 95% = 12.59), the fraction of common landmarks with
 ``d2 <= 9`` (>= 90%), and the trajectory difference small against the travelled distance. Each
 failed check says what drifted. `monte_carlo` runs seeds of the synthetic generator and returns the
-ANEES over time with its two-sided 95% chi-square bounds.
+ANEES over time of each EKF linearisation (`VARIANTS`) with its two-sided 95% chi-square bounds.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ D2_MEDIAN_MAX = 1.0
 D2_P95_MAX = 12.59  # chi2(6) 95%
 LANDMARK_FRACTION_MIN = 0.90
 TRAJ_RMSE_FRACTION_MAX = 0.01  # of the travelled distance
-VARIANTS = {"standard": {}, "fej": {"fej": True}}  # EKF variants of the Monte Carlo: name -> EKFConfig changes
+VARIANTS = ("standard", "fej", "invariant")  # the EKF linearisations of the Monte Carlo (EKFConfig.linearisation)
 
 
 @dataclass
@@ -73,52 +73,62 @@ def compare(ekf: Estimate, smoother: Estimate) -> ConsistencyReport:
     return report
 
 
-def matched_drive(noise, seed: int, frames: int | None = None, outliers: float = 0.0):
-    """A synthetic drive whose simulated noise is exactly the noise model (no bias): NEES should be chi2(6)."""
+def matched_drive(noise, seed: int, frames: int | None = None, landmark_range: float | None = None, outliers: float = 0.0):
+    """A synthetic drive whose simulated noise is exactly the noise model (no bias): NEES should be chi2(6).
+    ``landmark_range``: the generator's ``max_depth`` (landmarks are seen up to that depth; default 60 m)."""
     from core.datasets import synthetic
 
     overrides = dict(pixel_sigma=noise.pixel_sigma, velocity_noise_density=tuple(np.sqrt(noise.process_noise)),
                      velocity_bias=(0.0,) * 6, outlier_fraction=outliers)
     if frames is not None:
         overrides["frames"] = frames
+    if landmark_range is not None:
+        overrides["max_depth"] = landmark_range
     return synthetic.generate(synthetic.preset("default", seed=seed, **overrides), name=f"mc-{seed}")
 
 
 def nees_run(args) -> dict[str, np.ndarray]:
-    """One Monte Carlo run: pose NEES over time for each EKF variant (a process-pool task)."""
+    """One Monte Carlo run: pose NEES over time for each EKF linearisation (a process-pool task)."""
     from bench import runner
 
-    seed, cfg, frames, variants = args
-    dataset = matched_drive(cfg.noise, seed, frames)
+    seed, cfg, frames, variants, landmark_range = args
+    dataset = matched_drive(cfg.noise, seed, frames, landmark_range)
     out = {}
-    for name, ekf_changes in variants.items():
-        run_cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, mode="slam", **ekf_changes))
+    for name in variants:
+        run_cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, mode="slam", linearisation=name))
         est = runner.run(dataset, "ekf", run_cfg, progress=False).estimate
         out[name] = metrics.pose_d2(est.world_T_imu, est.pose_cov, dataset.gt_world_T_imu)
     out["t"] = dataset.timestamps - dataset.timestamps[0]
     return out
 
 
-def monte_carlo(cfg, runs: int, jobs: int = 1, frames: int | None = None, variants: dict | None = None) -> dict:
-    """ANEES over time of each EKF variant over ``runs`` seeds, with the 95% chi-square bounds."""
+def monte_carlo(cfg, runs: int, jobs: int = 1, frames: int | None = None, variants=VARIANTS,
+                landmark_range: float | None = None) -> dict:
+    """ANEES over time of each EKF linearisation over ``runs`` seeds, with the 95% chi-square bounds."""
     import concurrent.futures as futures
     import multiprocessing
 
-    variants = variants or {"standard": {}}
-    tasks = [(seed, cfg, frames, variants) for seed in range(runs)]
+    tasks = [(seed, cfg, frames, tuple(variants), landmark_range) for seed in range(runs)]
     if jobs > 1:
         with futures.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
             results = list(pool.map(nees_run, tasks))
     else:
         results = [nees_run(t) for t in tasks]
     lo, hi = chi2.mean_bounds(6, runs)
-    out = {"runs": runs, "bounds": (lo, hi), "t": results[0]["t"], "anees": {}, "summary": {}}
+    out = {"runs": runs, "bounds": (lo, hi), "t": results[0]["t"], "anees": {}, "summary": {},
+           "landmark_range_m": float(landmark_range or _default_range())}
     for name in variants:
         anees = np.mean([r[name] for r in results], axis=0)
         out["anees"][name] = anees
         out["summary"][name] = {"anees_mean": float(anees.mean()), "anees_final": float(anees[-1]),
                                 "fraction_in_bounds": float(np.mean((anees >= lo) & (anees <= hi)))}
     return out
+
+
+def _default_range() -> float:
+    from core.datasets import synthetic
+
+    return synthetic.PRESETS["default"].max_depth
 
 
 def write_report(out, mc: dict) -> None:
@@ -134,17 +144,18 @@ def write_report(out, mc: dict) -> None:
 
     lo, hi = mc["bounds"]
     fig, ax = plt.subplots(figsize=(7.5, 4))
-    plots.anees(ax, mc["t"], mc["anees"], lo, hi, mc["runs"])
+    plots.anees(ax, mc["t"], mc["anees"], lo, hi, mc["runs"], mc["landmark_range_m"])
     fig.tight_layout()
     fig.savefig(out / "anees.png", dpi=110)
     plt.close(fig)
     files.write_json(out / "consistency.json", {"runs": mc["runs"], "bounds": [lo, hi], "summary": mc["summary"],
-                                                "t": mc["t"], "anees": mc["anees"]})
-    header = "| EKF variant | mean ANEES | final ANEES | time in bounds |\n|---|---|---|---|\n"
+                                                "landmark_range_m": mc["landmark_range_m"], "t": mc["t"], "anees": mc["anees"]})
+    header = "| EKF linearisation | mean ANEES | final ANEES | time in bounds |\n|---|---|---|---|\n"
     rows = "".join(f"| {name} | {s['anees_mean']:.2f} | {s['anees_final']:.2f} | {100 * s['fraction_in_bounds']:.0f}% |\n"
                    for name, s in mc["summary"].items())
     text = (f"# vislam consistency: Monte Carlo NEES\n\n{mc['runs']} seeds of the synthetic drive with noise matched to "
-            f"the noise model (no bias). Pose NEES (6 dof) averaged over runs; two-sided 95% bounds "
+            f"the noise model (no bias), landmarks seen up to {mc['landmark_range_m']:g} m. Pose NEES (6 dof) averaged "
+            f"over runs; two-sided 95% bounds "
             f"[{lo:.2f}, {hi:.2f}].\n\n{header}{rows}\n![ANEES over time](anees.png)\n")
     (out / "report.md").write_text(text)
     img = base64.b64encode((out / "anees.png").read_bytes()).decode()
@@ -153,6 +164,6 @@ def write_report(out, mc: dict) -> None:
     (out / "report.html").write_text(
         "<!doctype html><html><head><meta charset='utf-8'><title>vislam consistency</title></head><body "
         "style='font-family:sans-serif;max-width:900px;margin:2em auto'><h1>Monte Carlo NEES</h1>"
-        f"<p>{mc['runs']} seeds; 95% bounds [{lo:.2f}, {hi:.2f}].</p><table border=1 cellpadding=4>"
-        "<tr><th>EKF variant</th><th>mean ANEES</th><th>final ANEES</th><th>time in bounds</th></tr>"
+        f"<p>{mc['runs']} seeds, landmarks seen up to {mc['landmark_range_m']:g} m; 95% bounds [{lo:.2f}, {hi:.2f}].</p>"
+        "<table border=1 cellpadding=4><tr><th>EKF linearisation</th><th>mean ANEES</th><th>final ANEES</th><th>time in bounds</th></tr>"
         f"{html_rows}</table><img style='max-width:100%' src='data:image/png;base64,{img}'></body></html>")

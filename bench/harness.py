@@ -157,7 +157,7 @@ def default_out() -> Path:
 
 
 def main(args) -> int:
-    cfg = config_mod.load(args.config, args.preset)
+    cfg = config_mod.from_args(args)
     if args.data:
         strides = {s: args.feature_stride for s in args.data}
     else:

@@ -96,13 +96,15 @@ def d2_over_time(ax, t: np.ndarray, d2: np.ndarray, lower: float, upper: float, 
     ax.legend(fontsize=8)
 
 
-def anees(ax, t: np.ndarray, values: dict[str, np.ndarray], lower: float, upper: float, runs: int) -> None:
+def anees(ax, t: np.ndarray, values: dict[str, np.ndarray], lower: float, upper: float, runs: int,
+          landmark_range_m: float | None = None) -> None:
     for name, v in values.items():
         ax.semilogy(t, v, lw=1, label=name)
     ax.axhline(lower, color="k", ls=":", label=f"95% bounds, N={runs}")
     ax.axhline(upper, color="k", ls=":")
-    ax.axhline(6, color="tab:green", ls="--", lw=1)
+    ax.axhline(6, color="0.5", ls="--", lw=1, label="expected (6)")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("ANEES (pose, 6 dof)")
-    ax.set_title("Monte Carlo ANEES against ground truth")
+    seen = "" if landmark_range_m is None else f", landmarks seen up to {landmark_range_m:g} m"
+    ax.set_title(f"Monte Carlo ANEES against ground truth{seen}")
     ax.legend(fontsize=8)

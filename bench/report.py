@@ -50,8 +50,9 @@ NOTES = [
 
 
 def preamble(summary: dict) -> str:
-    return (f"Configuration preset '{summary.get('preset', 'default')}' (resolved values in config.toml), "
-            f"{summary['machine']['cpus']} CPUs.")
+    linearisation = summary.get("config", {}).get("ekf", {}).get("linearisation", "standard")
+    return (f"Configuration preset '{summary.get('preset', 'default')}', EKF linearisation '{linearisation}' "
+            f"(resolved values in config.toml), {summary['machine']['cpus']} CPUs.")
 
 
 def markdown(summary: dict, figures: dict[str, list[tuple[str, str]]]) -> str:

@@ -3,10 +3,12 @@
 Both backends share the noise models, priors and gates; the smoother runs without the Huber kernel
 (the EKF has none) and relinearises every update, so that its online estimate is the reference the
 EKF should match. The fixed drive keeps its landmarks within 20 m, where a stereo triangulation is
-close to Gaussian: with far points (60 m, 1 px of disparity noise is ~16% of depth) the EKF is
-overconfident against ground truth, which is measured by the Monte Carlo below, not hidden here.
-The pose d2 median (<= 1) is not met yet, on either drive: that check is a strict xfail, so it
-turns red, and must be un-marked, the day the EKF meets it; the other checks are asserted.
+close to Gaussian (at 60 m, 1 px of disparity noise is ~16% of depth; the Monte Carlo measures that).
+
+The EKF linearisations that keep the global transform unobservable (first-estimates Jacobians and the
+invariant error) must pass every check on both drives. The course's standard EKF passes the tail, map
+and trajectory checks but not the median: it gains information along the unobservable directions (the
+known EKF-SLAM inconsistency), and the median check is what catches it.
 """
 
 import dataclasses
@@ -20,6 +22,10 @@ from bench.cli import main
 from core import datasets
 from core.camera import StereoCamera
 from core.datasets import synthetic
+from filters import invariant
+from filters.ekf import LINEARISATIONS
+
+CONSISTENT = ("fej", "invariant")
 
 
 def matched_config(max_depth=120.0):
@@ -35,6 +41,17 @@ def matched_config(max_depth=120.0):
 CFG = matched_config()
 
 
+def with_linearisation(cfg, linearisation):
+    return dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, linearisation=linearisation))
+
+
+def all_runs(dataset, cfg):
+    """The smoother and the EKF under every linearisation."""
+    runs = {lin: runner.run(dataset, "ekf", with_linearisation(cfg, lin)).estimate for lin in LINEARISATIONS}
+    runs["isam2"] = runner.run(dataset, "isam2", cfg).estimate
+    return runs
+
+
 @pytest.fixture(scope="module")
 def fixed_drive():
     n = CFG.noise
@@ -45,61 +62,56 @@ def fixed_drive():
 
 @pytest.fixture(scope="module")
 def fixed_runs(fixed_drive):
-    return {b: runner.run(fixed_drive, b, CFG).estimate for b in ("ekf", "isam2")}
+    return all_runs(fixed_drive, CFG)
 
 
 @pytest.fixture(scope="module")
 def kitti_runs():
-    cfg = matched_config(max_depth=25.0)
-    ds = datasets.load("kitti00-vo", feature_stride=3)
-    return {b: runner.run(ds, b, cfg).estimate for b in ("ekf", "isam2")}
+    return all_runs(datasets.load("kitti00-vo", feature_stride=3), matched_config(max_depth=25.0))
 
 
-# What the EKF meets today: the pose d2 tail, the map and the trajectory difference.
-PASSING_CHECKS = ("95th percentile", "common landmarks", "trajectory difference")
+@pytest.mark.parametrize("linearisation", CONSISTENT)
+@pytest.mark.parametrize("runs", ["fixed_runs", "kitti_runs"])
+def test_consistent_ekf_agrees_with_the_smoother(runs, linearisation, request):
+    runs = request.getfixturevalue(runs)
+    report = consistency.compare(runs[linearisation], runs["isam2"])
+    assert report.passed, str(report)
 
 
 @pytest.mark.parametrize("runs", ["fixed_runs", "kitti_runs"])
-def test_ekf_tail_map_and_trajectory_agree_with_the_smoother(runs, request):
+def test_check_catches_the_standard_ekf_overconfidence(runs, request):
+    """The standard EKF meets the tail, map and trajectory checks; its pose d2 median is above 1."""
     runs = request.getfixturevalue(runs)
-    report = consistency.compare(runs["ekf"], runs["isam2"])
-    failed = [f for f in report.failures if any(check in f for check in PASSING_CHECKS)]
-    assert not failed, str(report)
+    report = consistency.compare(runs["standard"], runs["isam2"])
+    assert report.d2_median > consistency.D2_MEDIAN_MAX
+    assert len(report.failures) == 1 and "median" in report.failures[0], str(report)
 
 
-@pytest.mark.xfail(strict=True, reason="pose d2 median: fixed drive 1.26, kitti00-vo 2.6 (> 1): the EKF is slightly "
-                                       "overconfident against the smoother's online estimate (issue 6)")
-@pytest.mark.parametrize("runs", ["fixed_runs", "kitti_runs"])
-def test_ekf_pose_d2_median_agrees_with_the_smoother(runs, request):
-    runs = request.getfixturevalue(runs)
-    report = consistency.compare(runs["ekf"], runs["isam2"])
-    assert report.d2_median <= consistency.D2_MEDIAN_MAX, str(report)
-
-
-def test_check_fails_for_an_overconfident_ekf(fixed_runs):
-    baseline = consistency.compare(fixed_runs["ekf"], fixed_runs["isam2"])
-    shrunk = dataclasses.replace(fixed_runs["ekf"], pose_cov=fixed_runs["ekf"].pose_cov / 10.0,
-                                 landmark_cov=fixed_runs["ekf"].landmark_cov / 10.0)
+@pytest.mark.parametrize("linearisation", CONSISTENT)
+def test_check_fails_for_an_overconfident_ekf(fixed_runs, linearisation):
+    ekf = fixed_runs[linearisation]
+    shrunk = dataclasses.replace(ekf, pose_cov=ekf.pose_cov / 10.0, landmark_cov=ekf.landmark_cov / 10.0)
     report = consistency.compare(shrunk, fixed_runs["isam2"])
-    # the checks the real EKF passes (p95, the map) fail once its covariance is 10x too small
-    for check in ("95th percentile", "common landmarks"):
-        assert not any(check in f for f in baseline.failures), baseline
-        assert any(check in f for f in report.failures), report
+    assert any("median" in f for f in report.failures), report
 
 
-def test_check_fails_for_a_sign_flipped_jacobian(fixed_drive, fixed_runs):
-    true_jacobians = StereoCamera.jacobians
+@pytest.mark.parametrize("linearisation", CONSISTENT)
+def test_check_fails_for_a_sign_flipped_jacobian(fixed_drive, fixed_runs, linearisation):
+    camera_jacobians, invariant_jacobians = StereoCamera.jacobians, invariant.jacobians
 
-    def flipped(self, world_T_imu, m):
-        z, H_pose, H_landmark = true_jacobians(self, world_T_imu, m)
+    def flipped_camera(self, world_T_imu, m):
+        z, H_pose, H_landmark = camera_jacobians(self, world_T_imu, m)
         return z, -H_pose, H_landmark
 
-    with mock.patch.object(StereoCamera, "jacobians", flipped):
-        corrupted = runner.run(fixed_drive, "ekf", CFG).estimate
-    baseline = consistency.compare(fixed_runs["ekf"], fixed_runs["isam2"])
+    def flipped_invariant(camera, world_T_imu, m):
+        z, H_pose, H_landmark = invariant_jacobians(camera, world_T_imu, m)
+        return z, -H_pose, H_landmark
+
+    with mock.patch.object(StereoCamera, "jacobians", flipped_camera), \
+            mock.patch.object(invariant, "jacobians", flipped_invariant):
+        corrupted = runner.run(fixed_drive, "ekf", with_linearisation(CFG, linearisation)).estimate
     report = consistency.compare(corrupted, fixed_runs["isam2"])
-    for check in ("95th percentile", "trajectory difference"):
-        assert not any(check in f for f in baseline.failures), baseline
+    for check in ("median", "95th percentile", "common landmarks", "trajectory difference"):
         assert any(check in f for f in report.failures), report
 
 
@@ -107,7 +119,7 @@ def test_monte_carlo_cli(tmp_path, capsys):
     out = tmp_path / "mc"
     assert main(["consistency", "synthetic-small", "--runs", "3", "--jobs", "2", "--out", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "mean ANEES" in text and "standard" in text and "fej" in text
+    assert "mean ANEES" in text and all(name in text for name in LINEARISATIONS)
     assert (out / "anees.png").is_file() and "data:image/png;base64," in (out / "report.html").read_text()
     lo, hi = consistency.chi2.mean_bounds(6, 3)
     assert f"[{lo:.2f}, {hi:.2f}]" in (out / "report.md").read_text()
