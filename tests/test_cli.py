@@ -52,6 +52,12 @@ def test_dump_config_roundtrips_and_file_overrides(tmp_path, capsys):
     assert tomllib.loads(out)["noise"]["pixel_sigma"] == 2.5
     code, out, _ = run_cli(capsys, "dump-config", "--preset", "course")
     assert np.isclose(tomllib.loads(out)["noise"]["pixel_sigma"], 10.0)
+    assert tomllib.loads(out)["ekf"]["linearisation"] == "standard"
+    cfg.write_text("[ekf]\nlinearisation = 'fej'\n")
+    code, out, _ = run_cli(capsys, "dump-config", "--config", cfg)
+    assert tomllib.loads(out)["ekf"]["linearisation"] == "fej"
+    code, out, _ = run_cli(capsys, "dump-config", "--config", cfg, "--linearisation", "invariant")  # the flag wins
+    assert tomllib.loads(out)["ekf"]["linearisation"] == "invariant"
     cfg.write_text("[noise]\npixel_sigmaa = 2.5\n")
     code, _, err = run_cli(capsys, "dump-config", "--config", cfg)
     assert code == 2 and "unknown config key 'noise.pixel_sigmaa'" in err
@@ -121,6 +127,7 @@ def test_console_entry_point_has_no_traceback(tmp_path):
     ("[noise]\nprocess_noise = ['a', 2, 3, 4, 5, 6]\n", "list of 6 numbers"),
     ("[ekf]\nretire_after = 2.5\n", "whole number"),
     ("[ekf]\nmode = 'fly'\n", "mode"),
+    ("[ekf]\nlinearisation = 'iterated'\n", "linearisation"),
     ("[noise\n", "not valid TOML"),
     ("[noise]\npixel_sigma = 0\n", "pixel_sigma"),
     ("[isam2]\nfixed_lag = 1\n", "fixed_lag"),

@@ -12,6 +12,7 @@ known EKF-SLAM inconsistency), and the median check is what catches it.
 """
 
 import dataclasses
+import json
 from unittest import mock
 
 import numpy as np
@@ -117,9 +118,22 @@ def test_check_fails_for_a_sign_flipped_jacobian(fixed_drive, fixed_runs, linear
 
 def test_monte_carlo_cli(tmp_path, capsys):
     out = tmp_path / "mc"
-    assert main(["consistency", "synthetic-small", "--runs", "3", "--jobs", "2", "--out", str(out)]) == 0
+    args = ["consistency", "synthetic-small", "--runs", "3", "--jobs", "2", "--landmark-range", "20", "--out", str(out)]
+    assert main(args) == 0
     text = capsys.readouterr().out
     assert "mean ANEES" in text and all(name in text for name in LINEARISATIONS)
     assert (out / "anees.png").is_file() and "data:image/png;base64," in (out / "report.html").read_text()
     lo, hi = consistency.chi2.mean_bounds(6, 3)
-    assert f"[{lo:.2f}, {hi:.2f}]" in (out / "report.md").read_text()
+    report = (out / "report.md").read_text()
+    assert f"[{lo:.2f}, {hi:.2f}]" in report and "up to 20 m" in report
+    summary = json.loads((out / "consistency.json").read_text())["summary"]
+    for name in CONSISTENT:  # even over 12 s the standard EKF's overconfidence shows
+        assert summary[name]["anees_mean"] < summary["standard"]["anees_mean"]
+        assert summary[name]["fraction_in_bounds"] > 0.9
+
+
+def test_monte_carlo_cli_rejects_a_bad_range(tmp_path, capsys):
+    out = tmp_path / "mc"
+    assert main(["consistency", "synthetic-small", "--runs", "3", "--landmark-range", "0.5", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "--landmark-range" in err and err.count("\n") == 1 and not out.exists()

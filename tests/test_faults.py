@@ -1,4 +1,5 @@
-"""Fault tolerance: each faulty drive runs to the end on both backends with bounded error, and is counted."""
+"""Fault tolerance: each faulty drive runs to the end on both backends (the EKF under every linearisation)
+with bounded error, and is counted."""
 
 from dataclasses import replace
 
@@ -7,8 +8,11 @@ import pytest
 
 from bench import config, metrics, runner
 from core.datasets import Observations, synthetic
+from filters.ekf import LINEARISATIONS
 
 CFG = config.load()
+# the EKF under every linearisation, and the smoother
+RUNS = [("ekf", replace(CFG, ekf=replace(CFG.ekf, linearisation=lin))) for lin in LINEARISATIONS] + [("isam2", CFG)]
 
 
 def drive(**overrides):
@@ -80,16 +84,17 @@ def test_backends_run_to_the_end_with_bounded_error(fault):
     ds, injected = FAULTS[fault]()
     dead = runner.run(ds, "deadreckon", CFG)
     bound = max(2.0 * metrics.ate(dead.estimate.world_T_imu, ds.gt_world_T_imu, "none"), 0.5)
-    for backend in ("ekf", "isam2"):
-        result = runner.run(ds, backend, CFG)
+    for backend, cfg in RUNS:
+        result = runner.run(ds, backend, cfg)
         est = result.estimate
+        backend = f"{backend} ({cfg.ekf.linearisation})" if backend == "ekf" else backend
         assert result.frame_failures == 0, (fault, backend)
         assert est.world_T_imu.shape == (ds.num_frames, 4, 4) and np.all(np.isfinite(est.world_T_imu))
         err = metrics.ate(est.world_T_imu, ds.gt_world_T_imu, "none")
         assert err < bound, f"{fault}: {backend} ATE {err:.3f} m exceeds {bound:.3f} m"
         if fault == "zero/negative disparity":
             assert est.stats["gated_disparity_depth"] >= injected, backend
-        if fault == "landmark id reappears" and backend == "ekf":
+        if fault == "landmark id reappears" and backend.startswith("ekf"):
             assert est.stats["landmarks_reinitialised"] >= injected
     if fault == "very long tracks (slow drive)":
         obs = ds.observations
