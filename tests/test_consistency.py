@@ -1,8 +1,10 @@
 """Regression: the EKF stays consistent with the iSAM2 smoother; the checks can fail; Monte Carlo NEES.
 
-Both backends share the noise models, priors and gates; the smoother runs without the Huber kernel
-(the EKF has none) and relinearises every update, so that its online estimate is the reference the
-EKF should match. The fixed drive keeps its landmarks within 20 m, where a stereo triangulation is
+Both backends share the noise models, priors and the disparity/depth gates; the chi-square gates are
+off on both (the EKF's tests the innovation with its joint covariance, the smoother's the reprojection
+at the predicted pose, so on real data they reject different observations), the smoother runs without
+the Huber kernel (the EKF has none) and relinearises every update, so that its online estimate is the
+reference the EKF should match. The fixed drive keeps its landmarks within 20 m, where a stereo triangulation is
 close to Gaussian (at 60 m, 1 px of disparity noise is ~16% of depth; the Monte Carlo measures that).
 
 The EKF linearisations that keep the global transform unobservable (first-estimates Jacobians and the
@@ -35,7 +37,8 @@ def matched_config(max_depth=120.0):
         cfg,
         noise=dataclasses.replace(cfg.noise, max_depth=max_depth),
         ekf=dataclasses.replace(cfg.ekf, chi2_probability=None),
-        isam2=dataclasses.replace(cfg.isam2, huber_k=None, relinearize_skip=1, relinearize_threshold=0.01),
+        isam2=dataclasses.replace(cfg.isam2, huber_k=None, reprojection_probability=None, relinearize_skip=1,
+                                  relinearize_threshold=0.01),
     )
 
 
