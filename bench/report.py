@@ -15,6 +15,10 @@ def _f(value, digits=3) -> str:
     return str(value)
 
 
+def _percent(fraction) -> str:
+    return "—" if fraction is None else f"{100 * fraction:.1f}%"
+
+
 def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:
     """(title, header, rows) of the report's tables."""
     overview, backends, comp = [], [], []
@@ -28,7 +32,7 @@ def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:
                              _f(m["landmarks"])])
         c = d["comparison"]
         comp.append([name, _f(c["traj_rmse_m"]), _f(c["traj_max_m"]), _f(c["d2_median"]), _f(c["d2_p95"]),
-                     _f(c["landmark_median_m"]), _f(c["landmark_within_3sigma"]), _f(c["common_landmarks"])])
+                     _f(c["landmark_median_m"]), _percent(c["landmark_within_3sigma"]), _f(c["common_landmarks"])])
     return [
         ("Datasets", ["dataset", "release", "frames", "landmarks", "observations", "duration [s]", "truth",
                       "feature stride"], overview),
