@@ -77,7 +77,8 @@ def override(obj, values: dict, prefix: str = ""):
     for key, value in values.items():
         name = f"{prefix}{key}"
         if key not in fields:
-            raise ConfigError(f"unknown config key '{name}'")
+            hint = RENAMED.get(name)
+            raise ConfigError(f"unknown config key '{name}'" + (f" ({hint})" if hint else ""))
         current = getattr(obj, key)
         if dataclasses.is_dataclass(current):
             if not isinstance(value, dict):
@@ -104,6 +105,9 @@ def load(path: Path | None = None, preset: str = "default") -> RunConfig:
             raise ConfigError(f"{path}: not valid TOML ({exc})") from None
         config = override(config, values)
     return config
+
+
+RENAMED = {"ekf.fej": "renamed: linearisation = \"fej\""}  # keys of earlier releases -> what to write now
 
 
 def from_args(args) -> RunConfig:

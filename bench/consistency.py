@@ -116,7 +116,7 @@ def monte_carlo(cfg, runs: int, jobs: int = 1, frames: int | None = None, varian
         results = [nees_run(t) for t in tasks]
     lo, hi = chi2.mean_bounds(6, runs)
     out = {"runs": runs, "bounds": (lo, hi), "t": results[0]["t"], "anees": {}, "summary": {},
-           "landmark_range_m": float(landmark_range or _default_range())}
+           "landmark_range_m": float(_default_range() if landmark_range is None else landmark_range)}
     for name in variants:
         anees = np.mean([r[name] for r in results], axis=0)
         out["anees"][name] = anees

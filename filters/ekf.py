@@ -4,7 +4,8 @@ Prediction (:func:`filters.prediction.motion`): ``mu <- mu exp(tau u^)``, ``Sigm
 and ``Sigma_{pose,m} <- A Sigma_{pose,m}`` with ``A = exp(-tau ad(u))``; ``W = tau diag(process_noise)``
 (per second, :class:`core.estimation.NoiseModel`). Update with all accepted observations of a frame at
 once, ``z = M pi(cam_T_imu T^-1 m)`` (:mod:`filters.ekf_update`); the pose is corrected on the right,
-``mu <- mu exp((K r)_pose^)``, the landmarks additively.
+``mu <- mu exp((K r)_pose^)``, the landmarks additively (with the invariant error, below, the whole state
+is corrected on the left instead).
 
 Cost is bounded by the landmarks in view: landmarks not seen for ``retire_after`` frames are
 marginalised by dropping their rows and columns, which is exact for a Gaussian. As long as a retired
@@ -36,7 +37,8 @@ With ``landmark_init="constant"`` (``Hx = 0``) the landmark prior itself is info
 Invariant error (``linearisation="invariant"``, SLAM only; :mod:`filters.invariant`): the error of the
 whole state is taken on SE_{K+1}(3), ``X = exp(xi^) X_hat``. Its unobservable directions are constant
 and its error transition is the identity, so the nullspace holds with every Jacobian at the current
-estimate. Outputs stay in the course's right perturbation.
+estimate. ``P`` is then in the left-error coordinates (``[rho_p; phi]``, ``rho_j``); ``result()`` converts
+back to the course's right perturbation and to Cartesian landmark covariances.
 """
 
 from __future__ import annotations
@@ -80,10 +82,8 @@ class EKFConfig:
     - ``linearisation`` (SLAM mode only, ignored otherwise; module docstring): ``"standard"`` (the course's
       EKF, Jacobians at the current means), ``"fej"`` (first-estimates Jacobians) or ``"invariant"`` (the
       right-invariant error). Both alternatives keep the global transform unobservable, which the standard
-      EKF does not (it becomes overconfident on long drives). FEJ helps only when first estimates are good:
-      on the 400-frame synthetic drives (N = 25, matched noise) the ANEES is 30.7 / 5.6 / 5.6 (standard /
-      fej / invariant) with landmarks within 20 m and 57 / 236 / 8.8 with landmarks to 60 m, against
-      the bounds [4.72, 7.43].
+      EKF does not (it becomes overconfident on long drives). FEJ helps only when first estimates are
+      good: with far landmarks it is worse than the standard EKF (the README's Monte Carlo table).
     """
 
     mode: str = "slam"
@@ -120,7 +120,8 @@ class EKF:
     """The filter as an `Estimator`: feed frames in order with :meth:`process`, read :meth:`result`.
 
     State: the pose ``mu`` with the joint covariance ``P`` (pose rows first, then 3 rows per active
-    landmark in the order of ``_active``) in SLAM mode; the 6x6 pose covariance only otherwise.
+    landmark in the order of ``_active``; in the left-error coordinates of :mod:`filters.invariant` with
+    ``linearisation="invariant"``) in SLAM mode; the 6x6 pose covariance only otherwise.
     Landmark means (and, outside SLAM or once retired, their 3x3 covariances) live in arrays indexed
     by landmark id.
     """
@@ -258,9 +259,10 @@ class EKF:
         m, pixel_cov, Hx = self.camera.triangulate(self.mu, z, self._pixel_var)
         n = len(ids)
         if self.config.landmark_init == "constant":
-            pixel_cov, Hx = np.broadcast_to(self.config.landmark_init_var * np.eye(3), (n, 3, 3)), np.zeros((n, 3, 6))
+            pixel_cov = np.broadcast_to(self.config.landmark_init_var * np.eye(3), (n, 3, 3))
+            Hx = invariant.initialisation_jacobian(m, triangulated=False) if self._invariant else np.zeros((n, 3, 6))
         elif self._invariant:
-            Hx = invariant.initialisation_jacobian(n)
+            Hx = invariant.initialisation_jacobian(m)
         if self.config.mode == "slam":
             self.P = upd.augment(self.P, Hx, pixel_cov)
             self._slot[ids] = len(self._active) + np.arange(n)

@@ -13,7 +13,7 @@ a 3-D invariant-EKF SLAM", IEEE RA-L 2017). With this error:
 - a landmark in the body frame, ``y_j = R^T (m_j - p)``, changes by ``R_hat^T (rho_j - rho_p)``: no
   ``phi`` column, so ``H`` annihilates ``N = [I_6; [I_3, 0] per landmark]`` at *any* estimate;
 - a new landmark ``m = T s(z)`` has ``rho_new = rho_p + R_hat ds``: ``Hx = [I_3, 0]`` and the usual
-  world-frame triangulation covariance.
+  world-frame triangulation covariance (a constant Cartesian prior has ``Hx = [0, m^]`` instead).
 
 ``N`` is the global transform ``X -> exp(g^) X``, which no measurement sees. It is constant and the
 error transition is the identity, so the filter never gains information along it while every
@@ -60,10 +60,15 @@ def jacobians(camera: StereoCamera, world_T_imu: np.ndarray, landmarks: np.ndarr
     return camera.project_camera(q), H_pose, H_landmark
 
 
-def initialisation_jacobian(n: int) -> np.ndarray:
-    """``d rho_new / d xi_pose = [I_3, 0]`` for ``n`` new landmarks: (n, 3, 6)."""
-    Hx = np.zeros((n, 3, 6))
-    Hx[:, :, :3] = np.eye(3)
+def initialisation_jacobian(landmarks: np.ndarray, triangulated: bool = True) -> np.ndarray:
+    """``d rho_new / d xi_pose`` (n, 3, 6) for new landmarks (n, 3): ``[I_3, 0]`` for a triangulation
+    (``rho_new = rho_p + R_hat ds``); ``[0, m^]`` for a landmark whose Cartesian error ``dm`` is
+    independent of the pose (``landmark_init="constant"``: ``rho = dm + m^ phi``)."""
+    Hx = np.zeros((len(landmarks), 3, 6))
+    if triangulated:
+        Hx[:, :, :3] = np.eye(3)
+    else:
+        Hx[:, :, 3:] = se3.skew(landmarks)
     return Hx
 
 

@@ -128,6 +128,7 @@ def test_console_entry_point_has_no_traceback(tmp_path):
     ("[ekf]\nretire_after = 2.5\n", "whole number"),
     ("[ekf]\nmode = 'fly'\n", "mode"),
     ("[ekf]\nlinearisation = 'iterated'\n", "linearisation"),
+    ("[ekf]\nfej = true\n", "renamed: linearisation = \"fej\""),
     ("[noise\n", "not valid TOML"),
     ("[noise]\npixel_sigma = 0\n", "pixel_sigma"),
     ("[isam2]\nfixed_lag = 1\n", "fixed_lag"),

@@ -84,19 +84,26 @@ def test_consistent_ekf_agrees_with_the_smoother(runs, linearisation, request):
 
 @pytest.mark.parametrize("runs", ["fixed_runs", "kitti_runs"])
 def test_check_catches_the_standard_ekf_overconfidence(runs, request):
-    """The standard EKF meets the tail, map and trajectory checks; its pose d2 median is above 1."""
+    """The standard EKF's pose d2 median is above 1: the median check catches its known inconsistency."""
     runs = request.getfixturevalue(runs)
     report = consistency.compare(runs["standard"], runs["isam2"])
-    assert report.d2_median > consistency.D2_MEDIAN_MAX
-    assert len(report.failures) == 1 and "median" in report.failures[0], str(report)
+    assert any("median" in f for f in report.failures), str(report)
 
 
-@pytest.mark.parametrize("linearisation", CONSISTENT)
+# A 10x shrunk covariance: the consistent EKFs' d2 sit far below the tail and map limits, so only their
+# median check trips; the standard EKF, nearer those limits, trips the tail and map checks it passes.
+SHRUNK_TRIPS = {"standard": ("95th percentile", "common landmarks"), "fej": ("median",), "invariant": ("median",)}
+
+
+@pytest.mark.parametrize("linearisation", LINEARISATIONS)
 def test_check_fails_for_an_overconfident_ekf(fixed_runs, linearisation):
     ekf = fixed_runs[linearisation]
+    baseline = consistency.compare(ekf, fixed_runs["isam2"])
     shrunk = dataclasses.replace(ekf, pose_cov=ekf.pose_cov / 10.0, landmark_cov=ekf.landmark_cov / 10.0)
     report = consistency.compare(shrunk, fixed_runs["isam2"])
-    assert any("median" in f for f in report.failures), report
+    for check in SHRUNK_TRIPS[linearisation]:
+        assert not any(check in f for f in baseline.failures), baseline
+        assert any(check in f for f in report.failures), report
 
 
 @pytest.mark.parametrize("linearisation", CONSISTENT)
@@ -132,7 +139,7 @@ def test_monte_carlo_cli(tmp_path, capsys):
     summary = json.loads((out / "consistency.json").read_text())["summary"]
     for name in CONSISTENT:  # even over 12 s the standard EKF's overconfidence shows
         assert summary[name]["anees_mean"] < summary["standard"]["anees_mean"]
-        assert summary[name]["fraction_in_bounds"] > 0.9
+        assert lo <= summary[name]["anees_mean"] <= hi
 
 
 def test_monte_carlo_cli_rejects_a_bad_range(tmp_path, capsys):

@@ -13,6 +13,7 @@ from core import se3
 from core.datasets import synthetic
 from core.estimation import Frame, NoiseModel, frames
 from filters import ekf_update as upd
+from filters import invariant
 from filters.ekf import EKF, EKFConfig
 from filters.prediction import DeadReckoning, motion
 
@@ -369,6 +370,18 @@ def test_landmark_initial_covariance():
         EKFConfig(landmark_init="prior")
 
 
+def test_constant_landmark_prior_is_cartesian_under_the_invariant_error():
+    """Far from the origin, ``var I`` on ``rho_j`` would be ``var I + m^ Sigma_phi m^T`` in Cartesian terms."""
+    T0 = se3.exp(np.array([400.0, -300.0, 5.0, 0.01, 0.02, 1.2]))
+    z = camera.project_camera(np.array([[1.0, 0.5, 10.0], [-1.0, 0.2, 12.0]]))
+    ekf = EKF(camera, T0, NoiseModel(), EKFConfig(landmark_init="constant", landmark_init_var=5e-3, linearisation="invariant"))
+    ekf.process(frame(0, [0, 1], z))
+    assert np.allclose(ekf.result().landmark_cov, 5e-3 * np.eye(3), rtol=0, atol=1e-12)
+    # uncorrelated with the pose: dm = rho_j - m^ phi has zero cross-covariance with xi_pose
+    J = np.hstack([np.zeros((3, 3)), -se3.skew(ekf._mean[0]), np.eye(3)])
+    assert np.abs(J @ ekf.P[np.r_[0:6, 6:9]][:, :6]).max() < 1e-12
+
+
 # --- consistent linearisations: first-estimates Jacobians and the invariant error ----------------
 
 CONSISTENT = ("fej", "invariant")
@@ -518,8 +531,6 @@ def random_state(rng, K=3):
 
 
 def test_invariant_measurement_jacobians_match_numeric_left_perturbations():
-    from filters import invariant
-
     rng = np.random.default_rng(3)
     T, m = random_state(rng)
     z, H_pose, H_landmark = invariant.jacobians(camera, T, m)
@@ -538,8 +549,6 @@ def test_invariant_measurement_jacobians_match_numeric_left_perturbations():
 
 
 def test_invariant_noise_jacobian_and_correction_match_the_group():
-    from filters import invariant
-
     rng = np.random.default_rng(4)
     T, m = random_state(rng)
     K, X_hat, eps = len(m), group_element(T, m), 1e-6
@@ -559,8 +568,6 @@ def test_invariant_noise_jacobian_and_correction_match_the_group():
 
 def test_invariant_landmark_covariances_are_the_cartesian_ones():
     """``Cov(m_j)`` from the joint covariance of ``(xi_pose, rho_j)`` by the numeric Jacobian of ``m(xi)``."""
-    from filters import invariant
-
     rng = np.random.default_rng(5)
     T, m = random_state(rng)
     K = len(m)
