@@ -168,10 +168,9 @@ class EKF:
         self.mu, A = motion(self.mu, u, tau)
         P = self.P
         if self._invariant:
-            G = invariant.noise_jacobian(self.mu, self._mean[self._active])
-            GW = G @ self.noise.W(tau)
-            P += GW @ G.T
-            self.P = 0.5 * (P + P.T)
+            # W is diagonal: G W G^T = B B^T with B = G sqrt(W), which numpy computes exactly symmetric
+            B = invariant.noise_jacobian(self.mu, self._mean[self._active]) * np.sqrt(np.diag(self.noise.W(tau)))
+            P += B @ B.T
             return
         upd.transform_pose(P, A)
         P[:6, :6] += self.noise.W(tau)
