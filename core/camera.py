@@ -142,9 +142,11 @@ class StereoCamera:
             cov = cov + Hx @ pose_cov @ np.swapaxes(Hx, -1, -2)
         return m, cov, Hx
 
+    def depth(self, z: np.ndarray) -> np.ndarray:
+        """Triangulated depth ``fsu b / (uL - uR)`` [m]; ``inf`` where the disparity is not positive."""
+        d = self.disparity(z)
+        return np.where(d > 0, self.fsu * self.baseline / np.where(d > 0, d, 1.0), np.inf)
+
     def valid(self, z: np.ndarray, min_disparity: float, max_depth: float) -> np.ndarray:
         """Observation gate: disparity above ``min_disparity`` px and depth at most ``max_depth`` m."""
-        d = self.disparity(z)
-        with np.errstate(divide="ignore"):
-            depth = np.where(d > 0, self.fsu * self.baseline / np.where(d > 0, d, 1.0), np.inf)
-        return (d > min_disparity) & (depth <= max_depth)
+        return (self.disparity(z) > min_disparity) & (self.depth(z) <= max_depth)

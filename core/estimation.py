@@ -60,6 +60,7 @@ class NoiseModel:
     prior_sigma: tuple[float, ...] = (1e-3, 1e-3, 1e-3, 1e-4, 1e-4, 1e-4)  # first pose, m and rad
     min_disparity: float = 0.5  # px; observations at or below are never used
     max_depth: float = 120.0  # m; farther triangulations are never used
+    init_max_depth: float | None = None  # m; see `DelayedInitialisation` (None: initialise at the first sighting)
 
     def __post_init__(self):
         if len(self.process_noise) != 6 or min(self.process_noise) < 0:
@@ -70,6 +71,9 @@ class NoiseModel:
             raise ValueError(f"pixel_sigma must be > 0 px, got {self.pixel_sigma}")
         if self.min_disparity < 0 or not self.max_depth > 0:
             raise ValueError("min_disparity must be >= 0 px and max_depth > 0 m")
+        d = self.init_max_depth
+        if d is not None and (isinstance(d, bool) or not isinstance(d, (int, float)) or not d > 0):
+            raise ValueError(f"init_max_depth must be a number > 0 m or None, got {d!r}")
 
     def W(self, tau: float) -> np.ndarray:
         return tau * np.diag(self.process_noise)
@@ -77,6 +81,35 @@ class NoiseModel:
     @property
     def prior_covariance(self) -> np.ndarray:
         return np.diag(np.square(self.prior_sigma))
+
+
+class DelayedInitialisation:
+    """Which first sightings may initialise their landmark, under ``NoiseModel.init_max_depth``.
+
+    A stereo triangulation far away is far from Gaussian (depth ``fsu b / d`` with 1 px of disparity
+    noise is ~16% off at 60 m), and a filter linearises at it. Initialising only sightings that pass
+    a depth test would bias the first estimate: the sighting picked is the one whose disparity noise
+    made the point look nearer. So a landmark becomes *eligible* at a valid sighting triangulated
+    within ``init_max_depth`` and is initialised from its next valid sighting, whose noise is
+    independent of that choice; the sightings before are not used. Both backends apply the same rule.
+    """
+
+    def __init__(self, camera, init_max_depth: float | None):
+        self.camera, self.init_max_depth = camera, init_max_depth
+        self._eligible = np.zeros(0, dtype=bool)  # by landmark id
+
+    def ready(self, ids: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """For valid sightings ``z`` (n, 4) of landmarks ``ids`` (n,) not in the state: may each initialise now?"""
+        ids = np.asarray(ids, dtype=np.int64)
+        if self.init_max_depth is None:
+            return np.ones(len(ids), dtype=bool)
+        if len(ids) and ids.max() >= len(self._eligible):
+            grown = np.zeros(max(int(ids.max()) + 1, 2 * len(self._eligible)), dtype=bool)
+            grown[: len(self._eligible)] = self._eligible
+            self._eligible = grown
+        ready = self._eligible[ids].copy()
+        self._eligible[ids[self.camera.depth(z) <= self.init_max_depth]] = True
+        return ready
 
 
 @dataclass

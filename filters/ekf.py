@@ -49,7 +49,7 @@ import numpy as np
 
 from core import chi2, se3
 from core.camera import StereoCamera
-from core.estimation import Estimate, Frame, NoiseModel
+from core.estimation import DelayedInitialisation, Estimate, Frame, NoiseModel
 from filters import ekf_update as upd
 from filters import invariant
 from filters.prediction import motion
@@ -58,7 +58,8 @@ MODES = ("deadreckon", "mapping", "slam")
 LANDMARK_INITS = ("triangulation", "constant")
 LINEARISATIONS = ("standard", "fej", "invariant")
 STAT_KEYS = ("observations", "observations_used", "gated_disparity_depth", "gated_chi2", "behind_camera",
-             "landmarks_initialised", "landmarks_reinitialised", "landmarks_retired", "numerical_failures")
+             "sightings_before_initialisation", "landmarks_initialised", "landmarks_reinitialised", "landmarks_retired",
+             "numerical_failures")
 _UNSEEN, _ACTIVE, _RETIRED = 0, 1, 2
 
 
@@ -83,7 +84,8 @@ class EKFConfig:
       EKF, Jacobians at the current means), ``"fej"`` (first-estimates Jacobians) or ``"invariant"`` (the
       right-invariant error). Both alternatives keep the global transform unobservable, which the standard
       EKF does not (it becomes overconfident on long drives). FEJ helps only when first estimates are
-      good: with far landmarks it is worse than the standard EKF (the README's Monte Carlo table).
+      good: with far landmarks it is worse than the standard EKF unless ``NoiseModel.init_max_depth``
+      keeps far first estimates out (the README's Monte Carlo table).
     """
 
     mode: str = "slam"
@@ -131,6 +133,7 @@ class EKF:
         self.camera, self.noise, self.config = camera, noise, config
         self._pixel_var = float(noise.pixel_sigma) ** 2
         self._gate = config.chi2_gate
+        self._initialisation = DelayedInitialisation(camera, noise.init_max_depth)
         slam = config.mode == "slam"
         self._fej = slam and config.linearisation == "fej"
         self._invariant = slam and config.linearisation == "invariant"
@@ -188,6 +191,10 @@ class EKF:
         use = active & ok
         nis, dof = self._update(ids[use], z[use]) if use.any() else (0.0, 0)
         new = ok & ~active
+        if new.any():
+            waiting = np.flatnonzero(new)[~self._initialisation.ready(ids[new], z[new])]
+            new[waiting] = False
+            self.stats["sightings_before_initialisation"] += len(waiting)
         if new.any():
             self._initialise(k, ids[new], z[new], status[new] == _RETIRED)
         if self.config.retire_after is not None:

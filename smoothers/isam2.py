@@ -8,8 +8,9 @@ accepted stereo observation of landmark ``L(id)``.
 Observations pass the EKF's gates (:meth:`StereoCamera.valid`: disparity and depth) and, for a
 landmark already in the graph, a predicted-reprojection check at the predicted pose of the frame
 (the point must lie in front of the camera and its reprojection error must pass a chi-square test,
-``ISAM2Config.reprojection_probability``). A new
-landmark is triangulated from the predicted pose of its first accepted sighting.
+``ISAM2Config.reprojection_probability``). A new landmark is triangulated from the predicted pose of
+its first accepted sighting (with ``NoiseModel.init_max_depth``, the EKF's rule of
+:class:`core.estimation.DelayedInitialisation` picks that sighting).
 
 The iSAM2 smoother never aborts: GTSAM raises ``RuntimeError`` for indeterminate systems (and, with
 ``throwCheirality``, for points behind the camera), and a failed ``update`` leaves the ISAM2 object
@@ -32,7 +33,7 @@ import numpy as np
 
 from core import chi2
 from core.camera import StereoCamera
-from core.estimation import Estimate, Frame, NoiseModel, motion_increment
+from core.estimation import DelayedInitialisation, Estimate, Frame, NoiseModel, motion_increment
 from smoothers import graph as G
 from smoothers.graph import L, X
 
@@ -47,6 +48,7 @@ _COUNTERS = (
     "ignored_dropped_landmark",  # observation of a landmark dropped by a recovery
     "ignored_marginalized_landmark",  # observation of a landmark already marginalised (fixed lag)
     "duplicate_observations",  # a second observation of one landmark in one frame
+    "sightings_before_initialisation",  # NoiseModel.init_max_depth: sightings before a landmark may enter
     "dropped_factors",  # stereo factors removed by recoveries
     "dropped_landmarks",
     "dropped_degenerate",  # of which: behind every camera observing them when a rebuild was needed
@@ -138,6 +140,7 @@ class _GraphFrontEnd:
         self.stereo = G.StereoFactory(camera, noise.pixel_sigma, config.huber_k)
         p = config.reprojection_probability
         self._reprojection_gate = None if p is None else chi2.quantile(p, 4)
+        self._initialisation = DelayedInitialisation(camera, noise.init_max_depth)
         self.stats = {name: 0 for name in _COUNTERS}
         self._k = -1
         self._landmarks: dict[int, int] = {}  # live landmark id -> frame of its latest accepted sighting
@@ -223,10 +226,14 @@ class _GraphFrontEnd:
                 for r in rows[accept]:
                     lid = int(ids[r])
                     stereo.append((lid, self.stereo(k, lid, z[r])))
-            if new_rows:
-                rows = np.array(new_rows)
-                m, cov = self._initial_landmarks(pose, z[rows])
-                for r, point, P in zip(rows, m, cov):
+            new = np.array(new_rows, dtype=np.int64)
+            if new.size:
+                ready = self._initialisation.ready(ids[new], z[new])
+                self.stats["sightings_before_initialisation"] += int(np.count_nonzero(~ready))
+                new = new[ready]
+            if new.size:
+                m, cov = self._initial_landmarks(pose, z[new])
+                for r, point, P in zip(new, m, cov):
                     lid = int(ids[r])
                     self._lm_cov[lid] = P
                     values.insert(L(lid), np.asarray(point, dtype=float))

@@ -129,6 +129,8 @@ def test_console_entry_point_has_no_traceback(tmp_path):
     ("[ekf]\nmode = 'fly'\n", "mode"),
     ("[ekf]\nlinearisation = 'iterated'\n", "linearisation"),
     ("[ekf]\nfej = true\n", "renamed: linearisation = \"fej\""),
+    ("[noise]\ninit_max_depth = -1\n", "init_max_depth"),
+    ("[noise]\ninit_max_depth = 'far'\n", "init_max_depth"),
     ("[noise\n", "not valid TOML"),
     ("[noise]\npixel_sigma = 0\n", "pixel_sigma"),
     ("[isam2]\nfixed_lag = 1\n", "fixed_lag"),

@@ -604,3 +604,44 @@ def test_invariant_outputs_equal_the_standard_filter_where_both_are_exact():
     assert np.allclose(inv.pose_cov, std.pose_cov, rtol=1e-9, atol=1e-15)
     assert np.allclose(inv.landmarks, std.landmarks, atol=1e-12)
     assert np.allclose(inv.landmark_cov, std.landmark_cov, rtol=1e-9, atol=1e-15)
+
+
+# --- delayed initialisation (NoiseModel.init_max_depth) ---------------------------------------------
+
+
+def test_delayed_initialisation_waits_for_the_sighting_after_a_near_one():
+    from core.estimation import DelayedInitialisation
+
+    rule = DelayedInitialisation(camera, init_max_depth=20.0)
+    at = lambda depth: camera.project_camera(np.array([[1.0, 0.5, depth]]))  # noqa: E731
+    assert not rule.ready([7], at(50.0))[0] and not rule.ready([7], at(25.0))[0]
+    assert not rule.ready([7], at(18.0))[0]  # eligible from now on, but this sighting was picked by the test
+    assert rule.ready([7], at(21.0))[0]  # the next one initialises, whatever its depth
+    assert rule.ready([3], at(80.0)).tolist() == [False] and rule.ready([3, 7], np.vstack([at(80.0), at(5.0)])).tolist() == [False, True]
+    assert DelayedInitialisation(camera, None).ready([1, 2], np.vstack([at(90.0), at(90.0)])).all()
+    with pytest.raises(ValueError):
+        NoiseModel(init_max_depth=0.0)
+
+
+def test_delayed_initialisation_removes_the_selection_bias():
+    """Sightings of a point at 20 m, 1 px noise: the first to triangulate within 20 m is biased near; the next is not."""
+    from core.estimation import DelayedInitialisation
+
+    rng = np.random.default_rng(0)
+    truth = camera.project_camera(np.array([0.5, 0.2, 20.0]))
+    picked, used = [], []
+    for lid in range(3000):
+        rule = DelayedInitialisation(camera, init_max_depth=20.0)
+        chosen = None
+        for _ in range(50):
+            z = truth + rng.normal(size=4)
+            if chosen is None and camera.depth(z) <= 20.0:
+                chosen = camera.depth(z)
+            if rule.ready([lid], z[None])[0]:
+                used.append(camera.depth(z))
+                break
+        picked.append(chosen)
+    picked, used = np.array(picked), np.array(used)
+    se = 20.0 * np.sqrt(2.0) / (camera.fsu * camera.baseline / 20.0)  # depth sigma of one sighting
+    assert np.mean(picked) < 20.0 - 0.5 * se  # the first passing sighting is biased near
+    assert abs(np.median(used) - 20.0) < 0.1 * se  # the next one is not (median: depth = fb/d is skewed)

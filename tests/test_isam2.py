@@ -234,3 +234,20 @@ def test_fixed_lag_bounds_the_graph(small_drive):
     assert _ate(est.smoothed_world_T_imu, d.gt_world_T_imu) < ate_dr
     assert est.smoothed_world_T_imu.shape == full.smoothed_world_T_imu.shape
     assert est.landmark_ids.size == full.landmark_ids.size
+
+
+def test_delayed_initialisation_is_the_ekfs(small_drive):
+    """With ``init_max_depth`` both backends initialise the same landmarks after the same sightings."""
+    from dataclasses import replace
+
+    from bench import config, runner
+
+    cfg = config.load()
+    cfg = replace(cfg, noise=replace(cfg.noise, init_max_depth=20.0))
+    data = small_drive.select(max_frames=60)
+    ekf = runner.run(data, "ekf", cfg).estimate
+    smoother = runner.run(data, "isam2", cfg).estimate
+    assert ekf.stats["sightings_before_initialisation"] == smoother.stats["sightings_before_initialisation"] > 0
+    assert np.array_equal(ekf.landmark_ids, smoother.landmark_ids)
+    plain = runner.run(data, "ekf", config.load()).estimate
+    assert plain.stats["sightings_before_initialisation"] == 0 and len(plain.landmark_ids) >= len(ekf.landmark_ids)
