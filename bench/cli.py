@@ -173,7 +173,7 @@ def cmd_consistency(args) -> int:
     frames = 120 if args.data == "synthetic-small" else None
     mc = consistency.monte_carlo(cfg, args.runs, args.jobs, frames, consistency.VARIANTS, args.landmark_range)
     with StagedDir(args.out) as stage:
-        consistency.write_report(stage, mc)
+        consistency.write_report(stage, mc, cfg)
     lo, hi = mc["bounds"]
     for name, s in mc["summary"].items():
         print(f"{name:10s} mean ANEES {s['anees_mean']:.2f} (95% bounds [{lo:.2f}, {hi:.2f}]), "

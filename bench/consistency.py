@@ -116,7 +116,8 @@ def monte_carlo(cfg, runs: int, jobs: int = 1, frames: int | None = None, varian
         results = [nees_run(t) for t in tasks]
     lo, hi = chi2.mean_bounds(6, runs)
     out = {"runs": runs, "bounds": (lo, hi), "t": results[0]["t"], "anees": {}, "summary": {},
-           "landmark_range_m": float(_default_range() if landmark_range is None else landmark_range)}
+           "landmark_range_m": float(_default_range() if landmark_range is None else landmark_range),
+           "init_max_depth_m": cfg.noise.init_max_depth}
     for name in variants:
         anees = np.mean([r[name] for r in results], axis=0)
         out["anees"][name] = anees
@@ -131,16 +132,26 @@ def _default_range() -> float:
     return synthetic.PRESETS["default"].max_depth
 
 
-def write_report(out, mc: dict) -> None:
-    """``consistency.json``, ``anees.png`` and ``report.md``/``report.html`` (figure embedded) into ``out``."""
+def setup_text(mc: dict) -> str:
+    """One sentence: what the Monte Carlo ran."""
+    init = "" if mc["init_max_depth_m"] is None else f", landmarks initialised within {mc['init_max_depth_m']:g} m"
+    return (f"{mc['runs']} seeds of the synthetic drive with noise matched to the noise model (no bias), landmarks "
+            f"seen up to {mc['landmark_range_m']:g} m{init}. Pose NEES (6 dof) averaged over runs; two-sided 95% "
+            f"bounds [{mc['bounds'][0]:.2f}, {mc['bounds'][1]:.2f}].")
+
+
+def write_report(out, mc: dict, cfg) -> None:
+    """``consistency.json``, ``anees.png``, ``report.md``/``report.html`` (figure embedded) and the resolved
+    ``config.toml`` into ``out``."""
     import base64
+    import html
 
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from bench import files, plots
+    from bench import config, files, plots
 
     lo, hi = mc["bounds"]
     fig, ax = plt.subplots(figsize=(7.5, 4))
@@ -149,14 +160,13 @@ def write_report(out, mc: dict) -> None:
     fig.savefig(out / "anees.png", dpi=110)
     plt.close(fig)
     files.write_json(out / "consistency.json", {"runs": mc["runs"], "bounds": [lo, hi], "summary": mc["summary"],
-                                                "landmark_range_m": mc["landmark_range_m"], "t": mc["t"], "anees": mc["anees"]})
+                                                "landmark_range_m": mc["landmark_range_m"],
+                                                "init_max_depth_m": mc["init_max_depth_m"], "t": mc["t"], "anees": mc["anees"]})
+    (out / "config.toml").write_text(config.to_toml(cfg))
     header = "| EKF linearisation | mean ANEES | final ANEES | time in bounds |\n|---|---|---|---|\n"
     rows = "".join(f"| {name} | {s['anees_mean']:.2f} | {s['anees_final']:.2f} | {100 * s['fraction_in_bounds']:.0f}% |\n"
                    for name, s in mc["summary"].items())
-    text = (f"# vislam consistency: Monte Carlo NEES\n\n{mc['runs']} seeds of the synthetic drive with noise matched to "
-            f"the noise model (no bias), landmarks seen up to {mc['landmark_range_m']:g} m. Pose NEES (6 dof) averaged "
-            f"over runs; two-sided 95% bounds "
-            f"[{lo:.2f}, {hi:.2f}].\n\n{header}{rows}\n![ANEES over time](anees.png)\n")
+    text = f"# vislam consistency: Monte Carlo NEES\n\n{setup_text(mc)}\n\n{header}{rows}\n![ANEES over time](anees.png)\n"
     (out / "report.md").write_text(text)
     img = base64.b64encode((out / "anees.png").read_bytes()).decode()
     html_rows = "".join(f"<tr><td>{n}</td><td>{s['anees_mean']:.2f}</td><td>{s['anees_final']:.2f}</td>"
@@ -164,6 +174,6 @@ def write_report(out, mc: dict) -> None:
     (out / "report.html").write_text(
         "<!doctype html><html><head><meta charset='utf-8'><title>vislam consistency</title></head><body "
         "style='font-family:sans-serif;max-width:900px;margin:2em auto'><h1>Monte Carlo NEES</h1>"
-        f"<p>{mc['runs']} seeds, landmarks seen up to {mc['landmark_range_m']:g} m; 95% bounds [{lo:.2f}, {hi:.2f}].</p>"
+        f"<p>{html.escape(setup_text(mc))}</p>"
         "<table border=1 cellpadding=4><tr><th>EKF linearisation</th><th>mean ANEES</th><th>final ANEES</th><th>time in bounds</th></tr>"
         f"{html_rows}</table><img style='max-width:100%' src='data:image/png;base64,{img}'></body></html>")

@@ -15,6 +15,7 @@ known EKF-SLAM inconsistency), and the median check is what catches it.
 
 import dataclasses
 import json
+import tomllib
 from unittest import mock
 
 import numpy as np
@@ -136,6 +137,7 @@ def test_monte_carlo_cli(tmp_path, capsys):
     lo, hi = consistency.chi2.mean_bounds(6, 3)
     report = (out / "report.md").read_text()
     assert f"[{lo:.2f}, {hi:.2f}]" in report and "up to 20 m" in report
+    assert "ekf" in tomllib.loads((out / "config.toml").read_text())
     summary = json.loads((out / "consistency.json").read_text())["summary"]
     for name in CONSISTENT:  # even over 12 s the standard EKF's overconfidence shows
         assert summary[name]["anees_mean"] < summary["standard"]["anees_mean"]
