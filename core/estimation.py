@@ -72,7 +72,8 @@ class NoiseModel:
         if self.min_disparity < 0 or not self.max_depth > 0:
             raise ValueError("min_disparity must be >= 0 px and max_depth > 0 m")
         d = self.init_max_depth
-        if d is not None and (isinstance(d, bool) or not isinstance(d, (int, float)) or not d > 0):
+        if d is not None and (isinstance(d, (bool, np.bool_)) or not isinstance(d, (int, float, np.floating, np.integer))
+                              or not d > 0):
             raise ValueError(f"init_max_depth must be a number > 0 m or None, got {d!r}")
 
     def W(self, tau: float) -> np.ndarray:
@@ -91,7 +92,9 @@ class DelayedInitialisation:
     a depth test would bias the first estimate: the sighting picked is the one whose disparity noise
     made the point look nearer. So a landmark becomes *eligible* at a valid sighting triangulated
     within ``init_max_depth`` and is initialised from its next valid sighting, whose noise is
-    independent of that choice; the sightings before are not used. Both backends apply the same rule.
+    independent of that choice; the sightings before are not used. Both backends apply the rule to
+    the same sightings (valid, one per landmark and frame); the EKF also calls :meth:`forget` for a landmark it
+    retires, so that a re-initialisation waits for a near sighting again.
     """
 
     def __init__(self, camera, init_max_depth: float | None):
@@ -99,7 +102,8 @@ class DelayedInitialisation:
         self._eligible = np.zeros(0, dtype=bool)  # by landmark id
 
     def ready(self, ids: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """For valid sightings ``z`` (n, 4) of landmarks ``ids`` (n,) not in the state: may each initialise now?"""
+        """For valid sightings ``z`` (n, 4) of distinct landmarks ``ids`` (n,) not in the state: may each
+        initialise now? Call once per sighting: the near ones make their landmark eligible from the next."""
         ids = np.asarray(ids, dtype=np.int64)
         if self.init_max_depth is None:
             return np.ones(len(ids), dtype=bool)
@@ -108,8 +112,13 @@ class DelayedInitialisation:
             grown[: len(self._eligible)] = self._eligible
             self._eligible = grown
         ready = self._eligible[ids].copy()
-        self._eligible[ids[self.camera.depth(z) <= self.init_max_depth]] = True
+        self._eligible[ids[self.camera.depth(np.asarray(z, dtype=float)) <= self.init_max_depth]] = True
         return ready
+
+    def forget(self, ids: np.ndarray) -> None:
+        """Make ``ids`` wait for a near sighting again."""
+        ids = np.asarray(ids, dtype=np.int64)
+        self._eligible[ids[ids < len(self._eligible)]] = False
 
 
 @dataclass

@@ -57,7 +57,8 @@ from filters.prediction import motion
 MODES = ("deadreckon", "mapping", "slam")
 LANDMARK_INITS = ("triangulation", "constant")
 LINEARISATIONS = ("standard", "fej", "invariant")
-STAT_KEYS = ("observations", "observations_used", "gated_disparity_depth", "gated_chi2", "behind_camera",
+STAT_KEYS = ("observations", "observations_used", "gated_disparity_depth", "duplicate_observations", "gated_chi2",
+             "behind_camera",
              "sightings_before_initialisation", "landmarks_initialised", "landmarks_reinitialised", "landmarks_retired",
              "numerical_failures")
 _UNSEEN, _ACTIVE, _RETIRED = 0, 1, 2
@@ -69,7 +70,8 @@ class EKFConfig:
 
     - ``mode``: ``"deadreckon"`` (prediction only), ``"mapping"`` (pose from the prediction, each
       landmark its own 3x3 covariance, updated independently) or ``"slam"`` (joint pose + landmarks).
-    - ``landmark_init``: ``"triangulation"`` (stereo triangulation at the first valid sighting, covariance
+    - ``landmark_init``: ``"triangulation"`` (stereo triangulation at the first valid sighting, or the one
+      :class:`core.estimation.DelayedInitialisation` picks, with covariance
       ``G R G^T + Hx Sigma_pose Hx^T`` and cross-covariance ``Hx Sigma_pose,.``; in mapping mode the pose is
       given, so only ``G R G^T``) or ``"constant"`` (``landmark_init_var I``, uncorrelated; course: 5e-3).
     - ``landmark_init_var``: m^2 per axis, used by ``"constant"`` only.
@@ -185,6 +187,11 @@ class EKF:
         self.stats["observations"] += len(ids)
         ok = self.camera.valid(z, self.noise.min_disparity, self.noise.max_depth)
         self.stats["gated_disparity_depth"] += int(np.count_nonzero(~ok))
+        valid_rows = np.flatnonzero(ok)
+        repeat = np.ones(len(valid_rows), dtype=bool)
+        repeat[np.unique(ids[valid_rows], return_index=True)[1]] = False  # a landmark's first valid row is used
+        ok[valid_rows[repeat]] = False
+        self.stats["duplicate_observations"] += int(np.count_nonzero(repeat))
         status = self._status[ids]
         active = status == _ACTIVE
         self._last_seen[ids[active]] = k
@@ -294,6 +301,7 @@ class EKF:
             self._slot[kept] = np.arange(len(kept))
         self._active = kept
         self._status[gone] = _RETIRED
+        self._initialisation.forget(gone)  # a re-initialisation waits for a near sighting again
         self.stats["landmarks_retired"] += len(gone)
 
     # --- bookkeeping ------------------------------------------------------------------------------

@@ -645,3 +645,32 @@ def test_delayed_initialisation_removes_the_selection_bias():
     se = 20.0 * np.sqrt(2.0) / (camera.fsu * camera.baseline / 20.0)  # depth sigma of one sighting
     assert np.mean(picked) < 20.0 - 0.5 * se  # the first passing sighting is biased near
     assert abs(np.median(used) - 20.0) < 0.1 * se  # the next one is not (median: depth = fb/d is skewed)
+
+
+def test_a_landmark_seen_twice_in_a_frame_uses_its_first_valid_row():
+    z = camera.project_camera(np.array([[1.0, 0.5, 10.0], [1.0, 0.5, 12.0], [-1.0, 0.2, 8.0]]))
+    bad = z[0].copy()
+    bad[2] = bad[0] + 3.0  # negative disparity
+    ekf = EKF(camera, np.eye(4), NoiseModel(), EKFConfig())
+    ekf.process(frame(0, [5, 5, 5, 6], np.vstack([bad, z[0], z[1], z[2]])))
+    assert ekf._active.tolist() == [5, 6] and len(ekf.P) == 12  # initialised once
+    assert np.allclose(ekf._mean[5], camera.triangulate(np.eye(4), z[:1], 1.0)[0][0])
+    assert ekf.stats["duplicate_observations"] == 1 and ekf.stats["gated_disparity_depth"] == 1
+
+
+def test_a_retired_landmark_waits_for_a_near_sighting_again():
+    """Landmark 3 is retired after frame 1 and seen again far, then near, then at 40 m: it re-enters then.
+    Landmark 9, seen at 10 m in every frame, keeps the frames observed (retirement runs with updates)."""
+    noise = NoiseModel(init_max_depth=20.0)
+    ekf = EKF(camera, np.eye(4), noise, EKFConfig(retire_after=2))
+    at = lambda depth, x=0.5: camera.project_camera(np.array([[x, 0.2, depth]]))  # noqa: E731
+    sightings = [15.0, 15.0, None, None, None, 50.0, 15.0, 40.0]
+    for k, depth in enumerate(sightings):
+        ids, z = ([9], at(10.0, -1.0)) if depth is None else ([3, 9], np.vstack([at(depth), at(10.0, -1.0)]))
+        ekf.process(frame(k, ids, z))
+        if k == 1:
+            assert ekf._status[3] == 1  # initialised from the sighting after the near one
+    s = ekf.stats
+    assert s["landmarks_initialised"] == 2 and s["landmarks_retired"] == 1 and s["landmarks_reinitialised"] == 1
+    assert s["sightings_before_initialisation"] == 4  # frame 0 of both; 3 at frames 5 (far) and 6 (near)
+    assert np.isclose(camera.world_to_camera(ekf.mu, ekf._mean[3])[2], 40.0, rtol=0.05)  # re-initialised at frame 7

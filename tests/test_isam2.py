@@ -236,18 +236,32 @@ def test_fixed_lag_bounds_the_graph(small_drive):
     assert est.landmark_ids.size == full.landmark_ids.size
 
 
-def test_delayed_initialisation_is_the_ekfs(small_drive):
-    """With ``init_max_depth`` both backends initialise the same landmarks after the same sightings."""
-    from dataclasses import replace
+def test_duplicates_and_delayed_initialisation_match_the_ekf():
+    """A handmade stream: both backends use a landmark's first valid row of a frame, and initialise it
+    from the sighting after one within ``init_max_depth`` (20 m)."""
+    from filters.ekf import EKF, EKFConfig
 
-    from bench import config, runner
-
-    cfg = config.load()
-    cfg = replace(cfg, noise=replace(cfg.noise, init_max_depth=20.0))
-    data = small_drive.select(max_frames=60)
-    ekf = runner.run(data, "ekf", cfg).estimate
-    smoother = runner.run(data, "isam2", cfg).estimate
-    assert ekf.stats["sightings_before_initialisation"] == smoother.stats["sightings_before_initialisation"] > 0
-    assert np.array_equal(ekf.landmark_ids, smoother.landmark_ids)
-    plain = runner.run(data, "ekf", config.load()).estimate
-    assert plain.stats["sightings_before_initialisation"] == 0 and len(plain.landmark_ids) >= len(ekf.landmark_ids)
+    cam = synthetic.kitti_camera()
+    at = lambda depth, x: cam.project_camera(np.array([x, 0.2, depth]))  # noqa: E731
+    bad = at(15.0, 1.0)
+    bad[2] = bad[0] + 3.0  # negative disparity
+    stream = [  # (ids, pixels) per frame; the camera stands still
+        ([5, 5, 5, 6], [bad, at(50.0, 1.0), at(15.0, 1.0), at(10.0, -1.0)]),  # 5: first valid row is far
+        ([5, 6], [at(30.0, 1.0), at(10.0, -1.0)]),  # 6 enters
+        ([5, 6], [at(18.0, 1.0), at(10.0, -1.0)]),  # 5 eligible
+        ([5, 6], [at(17.0, 1.0), at(10.0, -1.0)]),  # 5 enters
+    ]
+    noise = NoiseModel(init_max_depth=20.0)
+    ekf = EKF(cam, np.eye(4), noise, EKFConfig())
+    smoother = ISAM2Smoother(cam, np.eye(4), noise, ISAM2Config())
+    for k, (ids, z) in enumerate(stream):
+        f = Frame(k, 0.1 * k, 0.1 if k else 0.0, np.zeros(6), np.array(ids), np.array(z))
+        ekf.process(f)
+        smoother.process(f)
+    a, b = ekf.result(), smoother.result()
+    assert b.per_frame["new_landmarks"].tolist() == [0, 1, 0, 1]
+    assert a.landmark_ids.tolist() == b.landmark_ids.tolist() == [5, 6]
+    for key, expected in (("sightings_before_initialisation", 4), ("duplicate_observations", 1), ("gated_disparity_depth", 1)):
+        assert a.stats[key] == b.stats[key] == expected, key
+    for est in (a, b):  # landmark 5 triangulated from its last sighting, 17 m ahead of the (still) camera
+        assert np.isclose(cam.world_to_camera(np.eye(4), est.landmarks[0])[2], 17.0, rtol=0.02)
