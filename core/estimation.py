@@ -84,6 +84,15 @@ class NoiseModel:
         return np.diag(np.square(self.prior_sigma))
 
 
+def repeated_rows(ids: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """Rows of a frame that repeat a landmark: of its rows that pass the gates (``ok``), only the first is used."""
+    valid = np.flatnonzero(ok)
+    repeat = np.zeros(len(ids), dtype=bool)
+    repeat[valid] = True
+    repeat[valid[np.unique(np.asarray(ids)[valid], return_index=True)[1]]] = False
+    return repeat
+
+
 class DelayedInitialisation:
     """Which first sightings may initialise their landmark, under ``NoiseModel.init_max_depth``.
 

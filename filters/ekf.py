@@ -49,7 +49,7 @@ import numpy as np
 
 from core import chi2, se3
 from core.camera import StereoCamera
-from core.estimation import DelayedInitialisation, Estimate, Frame, NoiseModel
+from core.estimation import DelayedInitialisation, Estimate, Frame, NoiseModel, repeated_rows
 from filters import ekf_update as upd
 from filters import invariant
 from filters.prediction import motion
@@ -187,10 +187,8 @@ class EKF:
         self.stats["observations"] += len(ids)
         ok = self.camera.valid(z, self.noise.min_disparity, self.noise.max_depth)
         self.stats["gated_disparity_depth"] += int(np.count_nonzero(~ok))
-        valid_rows = np.flatnonzero(ok)
-        repeat = np.ones(len(valid_rows), dtype=bool)
-        repeat[np.unique(ids[valid_rows], return_index=True)[1]] = False  # a landmark's first valid row is used
-        ok[valid_rows[repeat]] = False
+        repeat = repeated_rows(ids, ok)
+        ok &= ~repeat
         self.stats["duplicate_observations"] += int(np.count_nonzero(repeat))
         status = self._status[ids]
         active = status == _ACTIVE

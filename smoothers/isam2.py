@@ -33,7 +33,7 @@ import numpy as np
 
 from core import chi2
 from core.camera import StereoCamera
-from core.estimation import DelayedInitialisation, Estimate, Frame, NoiseModel, motion_increment
+from core.estimation import DelayedInitialisation, Estimate, Frame, NoiseModel, motion_increment, repeated_rows
 from smoothers import graph as G
 from smoothers.graph import L, X
 
@@ -191,14 +191,11 @@ class _GraphFrontEnd:
         if ids.size:
             ok = self.camera.valid(z, self.noise.min_disparity, self.noise.max_depth)
             self.stats["gated_disparity_depth"] += int(np.count_nonzero(~ok))
-            seen: set[int] = set()
+            repeat = repeated_rows(ids, ok)
+            self.stats["duplicate_observations"] += int(np.count_nonzero(repeat))
             existing_rows, new_rows = [], []
-            for row in np.flatnonzero(ok):
+            for row in np.flatnonzero(ok & ~repeat):
                 lid = int(ids[row])
-                if lid in seen:
-                    self.stats["duplicate_observations"] += 1
-                    continue
-                seen.add(lid)
                 if lid in self._landmarks:
                     existing_rows.append(row)
                 elif lid in self._dropped:

@@ -1,14 +1,29 @@
-"""Shared fixtures: small synthetic drives with ground truth, and the real data when it is present."""
+"""Shared fixtures: small synthetic drives with ground truth, the real data when it is present, and
+an independent matrix exponential."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from core.datasets import synthetic
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def expm(A, terms=40):
+    """Matrix exponential by scaling and squaring of the Taylor series (independent of the closed forms)."""
+    s = max(0, int(np.ceil(np.log2(max(np.linalg.norm(A), 1e-12)))) + 4)
+    A = A / 2**s
+    out, term = np.eye(len(A)), np.eye(len(A))
+    for k in range(1, terms):
+        term = term @ A / k
+        out = out + term
+    for _ in range(s):
+        out = out @ out
+    return out
 
 
 def real_file(name: str) -> Path:

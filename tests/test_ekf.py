@@ -8,6 +8,7 @@ from unittest import mock
 
 import numpy as np
 import pytest
+from conftest import expm
 
 from core import se3
 from core.datasets import synthetic
@@ -488,14 +489,6 @@ def test_linearisation_applies_to_slam_only(small_drive, linearisation):
 
 
 # --- the invariant error on SE_{K+1}(3), against a matrix-exponential series -----------------------
-
-
-def expm(A, terms=40):
-    out, term = np.eye(len(A)), np.eye(len(A))
-    for n in range(1, terms):
-        term = term @ A / n
-        out = out + term
-    return out
 
 
 def group_element(T, m):

@@ -3,6 +3,7 @@
 import gtsam
 import numpy as np
 import pytest
+from conftest import expm
 
 from core import se3
 
@@ -11,19 +12,6 @@ rng = np.random.default_rng(7)
 
 def random_twists(n, scale=1.0):
     return rng.normal(size=(n, 6)) * scale
-
-
-def expm(A, terms=40):
-    """Matrix exponential by scaling and squaring of the Taylor series (independent of the closed forms)."""
-    s = max(0, int(np.ceil(np.log2(max(np.linalg.norm(A), 1e-12)))) + 4)
-    A = A / 2**s
-    out, term = np.eye(len(A)), np.eye(len(A))
-    for k in range(1, terms):
-        term = term @ A / k
-        out = out + term
-    for _ in range(s):
-        out = out @ out
-    return out
 
 
 def test_hat_vee_roundtrip():
