@@ -70,6 +70,9 @@ def _coerce(name: str, value, current):
     return value
 
 
+RENAMED = {"ekf.fej": "renamed: linearisation = \"fej\""}  # keys of earlier releases -> what to write now
+
+
 def override(obj, values: dict, prefix: str = ""):
     """A copy of the dataclass ``obj`` with ``values`` (nested dicts for nested dataclasses) applied."""
     fields = {f.name for f in dataclasses.fields(obj)}
@@ -105,9 +108,6 @@ def load(path: Path | None = None, preset: str = "default") -> RunConfig:
             raise ConfigError(f"{path}: not valid TOML ({exc})") from None
         config = override(config, values)
     return config
-
-
-RENAMED = {"ekf.fej": "renamed: linearisation = \"fej\""}  # keys of earlier releases -> what to write now
 
 
 def from_args(args) -> RunConfig:

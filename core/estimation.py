@@ -6,6 +6,7 @@ each frame; they know nothing about files, plotting or timing.
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass, field
 from typing import Iterator, Protocol
 
@@ -72,8 +73,7 @@ class NoiseModel:
         if self.min_disparity < 0 or not self.max_depth > 0:
             raise ValueError("min_disparity must be >= 0 px and max_depth > 0 m")
         d = self.init_max_depth
-        if d is not None and (isinstance(d, (bool, np.bool_)) or not isinstance(d, (int, float, np.floating, np.integer))
-                              or not d > 0):
+        if d is not None and (isinstance(d, bool) or not isinstance(d, numbers.Real) or not d > 0):
             raise ValueError(f"init_max_depth must be a number > 0 m or None, got {d!r}")
 
     def W(self, tau: float) -> np.ndarray:
