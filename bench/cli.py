@@ -19,6 +19,13 @@ def _selection(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-frames", type=int, default=None, metavar="N", help="use at most N frames")
     parser.add_argument("--frame-range", type=frame_range, default=None, metavar="START:STOP",
                         help="use frames START to STOP-1 (before --max-frames)")
+    _truth(parser)
+
+
+def _truth(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--truth", type=Path, default=None, metavar="FILE",
+                        help="ground-truth poses, KITTI odometry or TUM format (default: <stem>_gt_poses.txt beside "
+                             "DATA when it exists); used only to score")
 
 
 def frame_range(text: str) -> tuple[int, int]:
@@ -45,6 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("datasets", help="list built-in datasets and layouts, or check a dataset")
     p.add_argument("--check", metavar="DATA", help="load DATA, print its statistics and the extrinsic self-check")
+    _truth(p)
 
     p = sub.add_parser("synth", help="write a synthetic drive with ground truth (2019/2020 layout)")
     p.add_argument("out", type=Path, metavar="OUT.npz")
@@ -70,7 +78,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("data", nargs="*", metavar="DATA", help="dataset files or built-in names (default: synthetic kitti00-vo)")
     p.add_argument("--out", type=Path, default=None, metavar="DIR", help="default results/<timestamp> (+ results/latest)")
     p.add_argument("--jobs", type=int, default=1, metavar="N", help="datasets run in N parallel processes")
+    p.add_argument("--calibrate", action="store_true",
+                   help="fit the [noise] section of each dataset from its own data first (as vislam calibrate)")
     _config(p)
+    _selection(p)
+
+    p = sub.add_parser("calibrate", help="fit the [noise] section (process noise, pixel sigma) from the data alone")
+    p.add_argument("data", nargs="+", metavar="DATA", help="dataset files or built-in names (pooled into one fit)")
+    p.add_argument("--out", type=Path, required=True, metavar="FILE.toml", help="the fitted [noise] section, for --config")
+    p.add_argument("--window", type=int, default=None, metavar="N", help="frames per window solve")
+    p.add_argument("--no-velocity-bias", dest="velocity_bias", action="store_false",
+                   help="do not fit a constant bias of the body velocities (fitted by default)")
+    _config(p, linearisation=False)
     _selection(p)
 
     p = sub.add_parser("consistency", help="Monte Carlo NEES of the EKF over seeds of the synthetic generator")
@@ -97,7 +116,7 @@ def cmd_datasets(args) -> int:
         for release, module in LAYOUTS.items():
             print(f"  {release:16s} keys: {', '.join(sorted(module.SIGNATURE))}")
         return 0
-    dataset = datasets.load(args.check)
+    dataset = datasets.load(args.check, truth=args.truth)
     for key, value in dataset.statistics().items():
         print(f"{key:30s} {value}")
     check = check_extrinsic(dataset)
@@ -140,7 +159,7 @@ def cmd_dump_config(args) -> int:
 def cmd_run(args) -> int:
     import numpy as np
 
-    from bench import config, runner
+    from bench import config, metrics, runner
 
     cfg = config.from_args(args)
     cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, mode=args.mode))
@@ -152,6 +171,10 @@ def cmd_run(args) -> int:
     runner.write(args.out, dataset, result, cfg)
     print(f"{args.backend} on {dataset.name}: {dataset.num_frames} frames in {result.runtime_s:.2f} s "
           f"(median {runner.frame_ms(result.frame_seconds)['median']:.2f} ms/frame), results in {args.out}")
+    if dataset.gt_world_T_imu is not None:
+        scores = metrics.truth_metrics(dataset, result.estimate)
+        print(f"against the {dataset.truth}: ATE {scores['ate_m']:.3f} m (4-DoF), {scores['ate_se3_m']:.3f} m (SE(3))"
+              + (f", mean pose NEES {scores['nees_mean']:.3g}" if "nees_mean" in scores else ""))
     return 0
 
 
@@ -159,6 +182,20 @@ def cmd_bench(args) -> int:
     from bench import harness
 
     return harness.main(args)
+
+
+def cmd_calibrate(args) -> int:
+    from bench import calibrate, config, runner
+
+    cfg = config.from_args(args)
+    if args.truth is not None:
+        raise DatasetError("calibrate fits from the data alone: --truth is not used here")
+    loaded = [runner.load_selected(spec, args) for spec in args.data]
+    result = calibrate.fit(loaded, cfg.noise, calibrate.settings(args.window, args.velocity_bias))
+    calibrate.write_toml(args.out, result, [d.name for d in loaded])
+    print(calibrate.describe(result))
+    print(f"wrote {args.out} (use it with --config)")
+    return 0 if result.converged else 1
 
 
 def cmd_consistency(args) -> int:
@@ -183,7 +220,7 @@ def cmd_consistency(args) -> int:
 
 
 COMMANDS = {"datasets": cmd_datasets, "synth": cmd_synth, "dump-config": cmd_dump_config, "run": cmd_run, "bench": cmd_bench,
-            "consistency": cmd_consistency}
+            "calibrate": cmd_calibrate, "consistency": cmd_consistency}
 
 
 def main(argv: list[str] | None = None) -> int:

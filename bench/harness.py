@@ -22,7 +22,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from bench import config as config_mod  # noqa: E402
-from bench import files, metrics, plots, report, runner  # noqa: E402
+from bench import calibrate, files, metrics, plots, report, runner  # noqa: E402
 from core import chi2, datasets  # noqa: E402
 from core.datasets import Dataset  # noqa: E402
 
@@ -33,13 +33,14 @@ BENCH_BACKENDS = ("deadreckon", "ekf", "isam2")
 D2_DOF = 6
 
 
-def run_all(loaded: dict[str, Dataset], cfg, jobs: int) -> dict[str, dict[str, runner.RunResult]]:
-    """Each (dataset, backend) in its own spawned process, ``jobs`` at a time (the EKF in SLAM mode)."""
+def run_all(loaded: dict[str, Dataset], configs: dict[str, config_mod.RunConfig], jobs: int) -> dict[str, dict[str, runner.RunResult]]:
+    """Each (dataset, backend) in its own spawned process, ``jobs`` at a time, with that dataset's
+    config (the EKF in SLAM mode)."""
     ctx = multiprocessing.get_context("spawn")
-    cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, mode="slam"))
+    configs = {s: dataclasses.replace(c, ekf=dataclasses.replace(c.ekf, mode="slam")) for s, c in configs.items()}
     results: dict[str, dict[str, runner.RunResult]] = {s: {} for s in loaded}
     with futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, max_tasks_per_child=1) as pool:
-        todo = {pool.submit(runner.run, ds, b, cfg): (s, b) for s, ds in loaded.items() for b in BENCH_BACKENDS}
+        todo = {pool.submit(runner.run, ds, b, configs[s]): (s, b) for s, ds in loaded.items() for b in BENCH_BACKENDS}
         for fut in futures.as_completed(todo):
             spec, backend = todo[fut]
             results[spec][backend] = fut.result()
@@ -79,18 +80,7 @@ def backend_metrics(dataset: Dataset, result: runner.RunResult) -> dict:
         "stats": est.stats,
     }
     if dataset.gt_world_T_imu is not None:
-        ref = dataset.gt_world_T_imu
-        out["ate_m"] = metrics.ate(est.world_T_imu, ref, "4dof")
-        out["ate_se3_m"] = metrics.ate(est.world_T_imu, ref, "se3")
-        out["rpe_m"] = metrics.rpe(est.world_T_imu, ref, metrics.rpe_delta(ref))
-        out["rotation_error_deg_median"] = float(np.degrees(np.median(metrics.rotation_errors(est.world_T_imu[:, :3, :3], ref[:, :3, :3]))))
-        if est.smoothed_world_T_imu is not None:
-            out["ate_smoothed_m"] = metrics.ate(est.smoothed_world_T_imu, ref, "4dof")
-        if est.pose_cov is not None and dataset.gt_kind == "ground truth":
-            out["nees_mean"] = float(np.mean(metrics.pose_d2(est.world_T_imu, est.pose_cov, ref)))
-        if dataset.gt_landmarks is not None and len(est.landmark_ids):
-            err = np.linalg.norm(est.landmarks - dataset.gt_landmarks[est.landmark_ids], axis=1)
-            out["landmark_error_median_m"] = float(np.median(err))
+        out.update(metrics.truth_metrics(dataset, est))
     return out
 
 
@@ -115,12 +105,13 @@ def figures(stage: Path, dataset: Dataset, results: dict[str, runner.RunResult],
     if dataset.gt_world_T_imu is not None:
         traj = {dataset.gt_kind: dataset.gt_world_T_imu, **traj}
     plots.trajectories_top_down(ax, traj, {"ekf": ekf.landmarks, "isam2": sm.landmarks})
-    save(fig, "trajectories", "Top-down trajectories of every backend with the EKF's and iSAM2's landmarks.")
+    save(fig, "trajectories", "Top-down trajectories of every backend with the EKF's and iSAM2's landmarks"
+         + (f", and the {dataset.gt_kind} (dashed)." if dataset.gt_world_T_imu is not None else "."))
 
     if dataset.gt_world_T_imu is not None:
         fig, ax = plt.subplots(figsize=(7.5, 4))
-        plots.error_vs_distance(ax, dataset.gt_world_T_imu, poses, dataset.gt_kind)
-        save(fig, "error_vs_distance", f"Position error against travelled distance, vs the {dataset.gt_kind}.")
+        plots.error_vs_distance(ax, dataset.gt_world_T_imu, {b: T[dataset.gt_frames] for b, T in poses.items()}, dataset.gt_kind)
+        save(fig, "error_vs_distance", f"Position error against travelled distance, vs the {dataset.truth}.")
 
     fig, axes = plt.subplots(4, 1, figsize=(7.5, 7), sharex=True)
     plots.envelope(axes, t, ekf.world_T_imu, ekf.pose_cov, sm.world_T_imu)
@@ -146,7 +137,7 @@ def dataset_metrics(dataset: Dataset, results: dict[str, runner.RunResult]) -> t
     comp, series = comparison(results["ekf"], results["isam2"])
     return {
         "frames": stats["frames"], "landmarks": stats["landmarks"], "observations": stats["observations"],
-        "duration_s": stats["duration_s"], "release": stats["release"], "ground_truth": dataset.gt_kind,
+        "duration_s": stats["duration_s"], "release": stats["release"], "ground_truth": dataset.truth,
         "backends": {b: backend_metrics(dataset, results[b]) for b in BENCH_BACKENDS},
         "comparison": comp,
     }, series
@@ -164,21 +155,34 @@ def main(args) -> int:
         strides = {s: k if args.feature_stride == 1 else args.feature_stride for s, k in DEFAULT_DATA.items()}
     if args.jobs < 1:
         raise datasets.DatasetError(f"--jobs must be >= 1, got {args.jobs}")
+    if args.truth is not None and len(strides) != 1:
+        raise datasets.DatasetError("--truth names the truth of one dataset: give exactly one DATA with it")
     loaded = {s: runner.load_selected(s, args, feature_stride=k) for s, k in strides.items()}
     names = [d.name for d in loaded.values()]
     if len(set(names)) != len(names):
         raise datasets.DatasetError(f"two datasets share a name ({', '.join(names)}): rename one")
-    results = run_all(loaded, cfg, args.jobs)
+    configs, fits = {s: cfg for s in loaded}, {}
+    if args.calibrate:
+        for spec, dataset in loaded.items():  # the noise of each dataset fitted from its own data
+            fits[spec] = calibrate.fit([dataset], cfg.noise, calibrate.settings())
+            configs[spec] = dataclasses.replace(cfg, noise=fits[spec].noise)
+            print(f"{dataset.name}: " + calibrate.describe(fits[spec]).replace("\n", "\n  "))
+    results = run_all(loaded, configs, args.jobs)
     out = args.out or default_out()
-    summary = {"datasets": {}, "preset": args.preset, "config": config_mod.as_dict(cfg), "machine": {"cpus": os.cpu_count()}}
+    summary = {"datasets": {}, "preset": args.preset, "calibrated": bool(args.calibrate),
+               "config": config_mod.as_dict(cfg), "machine": {"cpus": os.cpu_count()}}
     figs = {}
     with files.StagedDir(out) as stage:
         for spec, dataset in loaded.items():
             res = results[spec]
             summary["datasets"][dataset.name], series = dataset_metrics(dataset, res)
             summary["datasets"][dataset.name]["feature_stride"] = strides[spec]
+            if spec in fits:
+                summary["datasets"][dataset.name]["calibration"] = fits[spec].summary()
+                (stage / dataset.name).mkdir(parents=True, exist_ok=True)
+                (stage / dataset.name / "noise.toml").write_text(calibrate.toml_text(fits[spec], [dataset.name]))
             for r in res.values():
-                runner.write_files(stage / dataset.name, dataset, r, cfg)
+                runner.write_files(stage / dataset.name, dataset, r, configs[spec])
             figs[dataset.name] = figures(stage, dataset, res, series)
         files.write_json(stage / "metrics.json", summary)
         (stage / "config.toml").write_text(config_mod.to_toml(cfg))

@@ -129,3 +129,25 @@ def ekf_vs_smoother(ekf, smoother) -> Differences:
         landmark_distance=np.linalg.norm(ekf.landmarks[ie] - smoother.landmarks[js], axis=1),
         landmark_d2=landmark_d2(ekf.landmarks[ie], ekf.landmark_cov[ie], smoother.landmarks[js]),
     )
+
+
+def truth_metrics(dataset, est) -> dict:
+    """ATE (4-DoF and SE(3)), RPE, median rotation error and the pose NEES of an `Estimate` against a
+    `Dataset`'s ground truth, on the frames the truth covers."""
+    ref, at = dataset.gt_world_T_imu, dataset.gt_frames
+    poses = est.world_T_imu[at]
+    out = {
+        "ate_m": ate(poses, ref, "4dof"),
+        "ate_se3_m": ate(poses, ref, "se3"),
+        "rpe_m": rpe(poses, ref, rpe_delta(ref)),
+        "rotation_error_deg_median": float(np.degrees(np.median(rotation_errors(poses[:, :3, :3], ref[:, :3, :3])))),
+    }
+    if est.smoothed_world_T_imu is not None:
+        out["ate_smoothed_m"] = ate(est.smoothed_world_T_imu[at], ref, "4dof")
+    if est.pose_cov is not None and dataset.gt_kind == "ground truth" and at[0] == 0:
+        # Unaligned: the estimate and the truth share the world frame of the first pose.
+        out["nees_mean"] = float(np.mean(pose_d2(poses, est.pose_cov[at], ref)))
+    if dataset.gt_landmarks is not None and len(est.landmark_ids):
+        err = np.linalg.norm(est.landmarks - dataset.gt_landmarks[est.landmark_ids], axis=1)
+        out["landmark_error_median_m"] = float(np.median(err))
+    return out

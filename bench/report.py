@@ -33,7 +33,7 @@ def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:
         c = d["comparison"]
         comp.append([name, _f(c["traj_rmse_m"]), _f(c["traj_max_m"]), _f(c["d2_median"]), _f(c["d2_p95"]),
                      _f(c["landmark_median_m"]), _percent(c["landmark_within_3sigma"]), _f(c["common_landmarks"])])
-    return [
+    tabs = [
         ("Datasets", ["dataset", "release", "frames", "landmarks", "observations", "duration [s]", "truth",
                       "feature stride"], overview),
         ("Backends", ["dataset", "backend", "ATE 4-DoF [m]", "ATE SE(3) [m]", "RPE [m]", "NEES", "runtime [s]",
@@ -41,6 +41,15 @@ def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:
         ("EKF vs iSAM2 (online)", ["dataset", "traj RMSE [m]", "traj max [m]", "pose d² median", "pose d² p95",
                                    "landmark median [m]", "landmarks d²≤9", "common landmarks"], comp),
     ]
+    fitted = [[name, " ".join(f"{v:.3g}" for v in c["process_noise"]), f"{c['pixel_sigma']:.3g}",
+               "yes" if c["converged"] else "NO", _f(c["iterations"]),
+               ", ".join(k for k, ok in c["identifiable"].items() if not ok) or "—"]
+              for name, d in summary["datasets"].items() if (c := d.get("calibration"))]
+    if fitted:
+        tabs.insert(1, ("Noise fitted from the data (vislam calibrate)",
+                        ["dataset", "process noise [dp; dθ] (m²/s, rad²/s)", "pixel σ [px]", "converged", "iterations",
+                         "not identifiable"], fitted))
+    return tabs
 
 
 NOTES = [
@@ -55,8 +64,10 @@ NOTES = [
 
 def preamble(summary: dict) -> str:
     linearisation = summary.get("config", {}).get("ekf", {}).get("linearisation", "standard")
+    noise = ("the noise of each dataset fitted from its own data (its noise.toml)" if summary.get("calibrated")
+             else "resolved values in config.toml")
     return (f"Configuration preset '{summary.get('preset', 'default')}', EKF linearisation '{linearisation}' "
-            f"(resolved values in config.toml), {summary['machine']['cpus']} CPUs.")
+            f"({noise}), {summary['machine']['cpus']} CPUs.")
 
 
 def markdown(summary: dict, figures: dict[str, list[tuple[str, str]]]) -> str:
@@ -102,7 +113,7 @@ def write(folder: Path, summary: dict, figures: dict[str, list[tuple[str, str]]]
 
 
 def console_table(summary: dict) -> str:
-    _, header, rows = tables(summary)[1]
+    _, header, rows = next(t for t in tables(summary) if t[0] == "Backends")
     keep = [0, 1, 2, 6, 7, 11]
     widths = [max(len(header[i]), *(len(r[i]) for r in rows)) for i in keep]
     fmt = "  ".join(f"{{:{w}}}" for w in widths)

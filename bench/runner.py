@@ -49,7 +49,7 @@ class RunResult:
 def load_selected(spec, args, feature_stride: int | None = None):
     """A dataset with the selection flags of ``args`` applied."""
     return datasets.load(spec, feature_stride=args.feature_stride if feature_stride is None else feature_stride,
-                         max_frames=args.max_frames, frame_range=args.frame_range)
+                         max_frames=args.max_frames, frame_range=args.frame_range, truth=getattr(args, "truth", None))
 
 
 def peak_rss_mb() -> float:

@@ -51,7 +51,8 @@ class NoiseModel:
 
     Process noise is per second: the pose increment of a step of ``tau`` seconds has covariance
     ``W = tau * diag(process_noise)`` in the right-perturbation tangent ``[dp; dtheta]``
-    (units m^2/s and rad^2/s). Pixel noise is iid on ``[uL, vL, uR, vR]``.
+    (units m^2/s and rad^2/s). Pixel noise is iid on ``[uL, vL, uR, vR]``. A constant ``velocity_bias``
+    (``vislam calibrate`` fits one) is subtracted from the measured velocities before any integration.
     """
 
     # Tuned on the synthetic drives: 4x the generator's white-noise density squared, to absorb its
@@ -62,6 +63,7 @@ class NoiseModel:
     min_disparity: float = 0.5  # px; observations at or below are never used
     max_depth: float = 120.0  # m; farther triangulations are never used
     init_max_depth: float | None = None  # m; see `DelayedInitialisation` (None: initialise at the first sighting)
+    velocity_bias: tuple[float, ...] = (0.0,) * 6  # [v; w] subtracted from the measured body velocities
 
     def __post_init__(self):
         if len(self.process_noise) != 6 or min(self.process_noise) < 0:
@@ -72,9 +74,15 @@ class NoiseModel:
             raise ValueError(f"pixel_sigma must be > 0 px, got {self.pixel_sigma}")
         if self.min_disparity < 0 or not self.max_depth > 0:
             raise ValueError("min_disparity must be >= 0 px and max_depth > 0 m")
+        if len(self.velocity_bias) != 6 or not np.all(np.isfinite(self.velocity_bias)):
+            raise ValueError(f"velocity_bias must be 6 finite values, got {self.velocity_bias}")
         d = self.init_max_depth
         if d is not None and (isinstance(d, bool) or not isinstance(d, numbers.Real) or not d > 0):
             raise ValueError(f"init_max_depth must be a number > 0 m or None, got {d!r}")
+
+    def corrected(self, u: np.ndarray) -> np.ndarray:
+        """The measured body velocity ``u = [v; w]`` less the fitted ``velocity_bias`` (what every backend integrates)."""
+        return np.asarray(u, dtype=float) - np.asarray(self.velocity_bias, dtype=float)
 
     def W(self, tau: float) -> np.ndarray:
         return tau * np.diag(self.process_noise)

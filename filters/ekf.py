@@ -155,7 +155,7 @@ class EKF:
 
     def process(self, frame: Frame) -> None:
         if frame.k > 0:
-            self._predict(np.asarray(frame.u, dtype=float), frame.tau)
+            self._predict(self.noise.corrected(frame.u), frame.tau)
         nis, dof = 0.0, 0
         if self.config.mode != "deadreckon" and len(frame.landmark_ids):
             ids = np.asarray(frame.landmark_ids, dtype=np.int64)

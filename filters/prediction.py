@@ -30,7 +30,7 @@ class DeadReckoning:
 
     def process(self, frame: Frame) -> None:
         if frame.k > 0:
-            self.mu, A = motion(self.mu, frame.u, frame.tau)
+            self.mu, A = motion(self.mu, self.noise.corrected(frame.u), frame.tau)
             self.cov = A @ self.cov @ A.T + self.noise.W(frame.tau)
         self._poses.append(self.mu.copy())
         self._covs.append(self.cov.copy())

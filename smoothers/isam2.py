@@ -179,8 +179,9 @@ class _GraphFrontEnd:
             pose = self.world_T_imu0
             motion = [G.prior_factor(pose, self.noise)]
         else:
-            pose = self._pose_estimate(k - 1) @ motion_increment(frame.u, frame.tau)
-            motion = [G.between_factor(k, frame.u, frame.tau, self.noise)]
+            u = self.noise.corrected(frame.u)
+            pose = self._pose_estimate(k - 1) @ motion_increment(u, frame.tau)
+            motion = [G.between_factor(k, u, frame.tau, self.noise)]
         values.insert(X(k), G.pose3(pose))
 
         stereo: list[tuple[int, gtsam.NonlinearFactor]] = []

@@ -52,9 +52,12 @@ class Dataset:
     """One drive: timestamps, body velocities, the stereo camera and sparse observations.
 
     ``velocities[k] = [v; w]`` (body frame, m/s and rad/s) drives the step from frame ``k`` to
-    ``k+1``. ``gt_world_T_imu`` (T, 4, 4) and ``gt_landmarks`` (M, 3, NaN where unknown) are
-    optional; ``gt_kind`` says whether they are ``"ground truth"`` or a ``"reference"`` solution.
-    Landmark ids are the file's feature indices, kept through any selection.
+    ``k+1``. Ground truth is optional and only for scoring: ``gt_world_T_imu`` (n, 4, 4) are the poses
+    of frames ``gt_frames`` (n,) (all frames, or those a pose file covers), ``gt_landmarks`` (M, 3,
+    NaN where unknown); ``gt_kind`` says whether they are ``"ground truth"`` or a ``"reference"``
+    solution and ``gt_source`` where they come from. ``start_world_T_imu`` is the first pose where the
+    file itself gives one (the generator's and kitti00-vo's world frames); otherwise the world is the
+    first IMU pose. Landmark ids are the file's feature indices, kept through any selection.
     """
 
     name: str
@@ -67,6 +70,9 @@ class Dataset:
     gt_world_T_imu: np.ndarray | None = None
     gt_landmarks: np.ndarray | None = None
     gt_kind: str | None = None
+    gt_frames: np.ndarray | None = None
+    gt_source: str | None = None
+    start_world_T_imu: np.ndarray | None = None
 
     @property
     def num_frames(self) -> int:
@@ -78,8 +84,15 @@ class Dataset:
 
     @property
     def initial_world_T_imu(self) -> np.ndarray:
-        """The first pose: the ground truth's where it exists, else the identity (world = first IMU pose)."""
-        return np.eye(4) if self.gt_world_T_imu is None else self.gt_world_T_imu[0].copy()
+        """The first pose: the file's own where it gives one, else the identity (world = first IMU pose)."""
+        return np.eye(4) if self.start_world_T_imu is None else self.start_world_T_imu.copy()
+
+    @property
+    def truth(self) -> str | None:
+        """What the ground truth is and covers, e.g. "ground truth: KITTI poses (0027_gt_poses.txt), 1101 of 1106 frames"."""
+        if self.gt_world_T_imu is None:
+            return None
+        return f"{self.gt_kind}: {self.gt_source or 'in the data file'}, {len(self.gt_frames)} of {self.num_frames} frames"
 
     def statistics(self) -> dict:
         per_frame = np.diff(self.observations.frame_ptr)
@@ -95,7 +108,7 @@ class Dataset:
             "median_dt_s": float(np.median(np.diff(self.timestamps))) if self.num_frames > 1 else 0.0,
             "observations_per_frame_median": float(np.median(per_frame)) if per_frame.size else 0.0,
             "nonpositive_disparity": int(np.count_nonzero(disparity <= 0)),
-            "ground_truth": self.gt_kind,
+            "ground_truth": self.truth,
         }
 
     def select(self, feature_stride: int = 1, max_frames: int | None = None, frame_range: tuple[int, int] | None = None) -> "Dataset":
@@ -112,9 +125,17 @@ class Dataset:
         rows = rows[obs.landmark_ids[rows] % feature_stride == 0]
         frames = obs.frames_of_rows()[rows] - start
         kept = Observations.from_triplets(stop - start, frames, obs.landmark_ids[rows], obs.pixels[rows])
-        gt = None if self.gt_world_T_imu is None else self.gt_world_T_imu[start:stop]
+        truth = {}
+        if self.gt_world_T_imu is not None:
+            inside = (self.gt_frames >= start) & (self.gt_frames < stop)
+            if inside.any():
+                truth = dict(gt_world_T_imu=self.gt_world_T_imu[inside], gt_frames=self.gt_frames[inside] - start)
+            else:
+                truth = dict(gt_world_T_imu=None, gt_frames=None, gt_kind=None, gt_source=None)
+        # A later first frame starts the world at its IMU pose (the file's start pose is frame 0's).
+        start_pose = self.start_world_T_imu if start == 0 else None
         return replace(self, timestamps=self.timestamps[start:stop], velocities=self.velocities[start:stop],
-                       observations=kept, gt_world_T_imu=gt)
+                       observations=kept, start_world_T_imu=start_pose, **truth)
 
 
 def require_shape(name: str, array: np.ndarray, shape: tuple) -> np.ndarray:
@@ -208,5 +229,8 @@ def build(name: str, release: str, timestamps, linear, angular, camera: StereoCa
         gt_landmarks = np.asarray(gt_landmarks, dtype=float)
         if gt_landmarks.shape != (num_landmarks, 3):
             raise DatasetError(f"'gt_landmarks' has shape {gt_landmarks.shape}, expected ({num_landmarks}, 3)")
+    has_truth = gt_world_T_imu is not None
     return Dataset(name, release, t, np.hstack([v, w]), camera, observations, int(num_landmarks),
-                   gt_world_T_imu, gt_landmarks, None if gt_world_T_imu is None else gt_kind)
+                   gt_world_T_imu, gt_landmarks, gt_kind if has_truth else None,
+                   gt_frames=np.arange(T) if has_truth else None,
+                   start_world_T_imu=gt_world_T_imu[0].copy() if has_truth else None)

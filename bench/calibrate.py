@@ -1,0 +1,69 @@
+"""`vislam calibrate`: the `[noise]` section fitted from the data (`smoothers.calibration`), as TOML for ``--config``."""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+from bench.config import _toml_value
+from bench.files import staged_file
+from core.datasets import Dataset
+from core.estimation import NoiseModel
+from smoothers.calibration import COMPONENTS, Calibration, CalibrationConfig, _windows, calibrate
+
+
+def settings(window: int | None = None, velocity_bias: bool = True) -> CalibrationConfig:
+    changes = {"fit_velocity_bias": velocity_bias}
+    if window is not None:
+        changes["window"] = window
+    try:
+        return dataclasses.replace(CalibrationConfig(), **changes)
+    except ValueError as exc:
+        from bench.config import ConfigError
+
+        raise ConfigError(f"calibrate: {exc}") from None
+
+
+def fit(loaded: list[Dataset], noise: NoiseModel, config: CalibrationConfig, progress: bool | None = None) -> Calibration:
+    """The fit with a progress bar (window solves) on a terminal."""
+    show = sys.stderr.isatty() if progress is None else progress
+    windows = sum(len(_windows(d, noise, config.window)) for d in loaded)
+    with tqdm(total=windows * config.max_iterations, desc="calibrate", unit="window", disable=not show, leave=False) as bar:
+        return calibrate(loaded, noise, config, progress=bar.update)
+
+
+def describe(result: Calibration) -> str:
+    """What was fitted, and whether the fit converged and every value was identifiable."""
+    n = result.noise
+    lines = [
+        f"process_noise = {_toml_value(tuple(float(f'{v:.4g}') for v in n.process_noise))}  # [dp; dtheta], m^2/s and rad^2/s",
+        f"pixel_sigma   = {n.pixel_sigma:.4g}  # px",
+    ]
+    if any(n.velocity_bias):
+        lines.append(f"velocity_bias = {_toml_value(tuple(float(f'{v:.4g}') for v in n.velocity_bias))}  # [v; w], m/s and rad/s")
+    state = "converged" if result.converged else "did NOT converge"
+    lines.append(f"{state} after {result.iterations} iteration(s); {result.windows} windows "
+                 f"({result.windows_failed} failed), {result.observations} stereo observations, "
+                 f"{100 * result.outlier_fraction:.1f}% of pixel residuals beyond 3 sigma")
+    weak = [c for c in COMPONENTS if not result.identifiable.get(c, False)]
+    if weak:
+        lines.append(f"not identifiable from this data (kept at the starting value): {', '.join(weak)}")
+    return "\n".join(lines)
+
+
+def toml_text(result: Calibration, names: list[str]) -> str:
+    n = result.noise
+    lines = [f"# vislam calibrate {' '.join(names)}", "# " + describe(result).replace("\n", "\n# "), "[noise]",
+             f"process_noise = {_toml_value(tuple(float(v) for v in n.process_noise))}",
+             f"pixel_sigma = {_toml_value(float(n.pixel_sigma))}"]
+    if any(n.velocity_bias):
+        lines.append(f"velocity_bias = {_toml_value(tuple(float(v) for v in n.velocity_bias))}")
+    return "\n".join(lines) + "\n"
+
+
+def write_toml(path: Path, result: Calibration, names: list[str]) -> None:
+    with staged_file(Path(path)) as tmp:
+        Path(tmp).write_text(toml_text(result, names))

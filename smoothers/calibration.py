@@ -1,0 +1,294 @@
+"""The noise model fitted from the data alone: variance-component estimation over windowed smoother solves.
+
+The drive is cut into windows of ``CalibrationConfig.window`` frames. Each window is the smoother's
+own graph (:mod:`smoothers.graph`): a Pose3 per frame, a ``BetweenFactorPose3`` per step with
+``W(tau) = tau diag(q)`` and a ``GenericStereoFactor3D`` per valid observation of a landmark seen at
+least twice in it (Huber on the stereo residual), its first pose held by a tight prior (the gauge).
+Each window is solved by Levenberg-Marquardt and linearised at its solution: whitened Jacobian
+``A`` (rows = residual components), whitened residual ``r``.
+
+Helmert's variance-component estimation (Förstner 1979; Koch, *Parameter Estimation and Hypothesis
+Testing in Linear Models*, 1999, 3.6): for a correctly weighted linear-Gaussian problem a residual
+component ``i`` at the solution has ``E[r_i^2] = 1 - h_i`` with the leverage
+``h_i = a_i^T (A^T A)^-1 a_i`` (the diagonal of the hat matrix; ``sum h_i`` = the number of unknowns).
+So the studentised residuals ``t_i = r_i / sqrt(1 - h_i)`` of one noise component (one axis of the
+process noise, or all pixels) have unit variance, and a variance ``s^2`` is rescaled by the robust
+variance of its ``t_i`` (:func:`robust_scale`: outliers and the Huber tail do not inflate it):
+
+    s^2  <-  s^2 * (1.4826 median |t_i|)^2.
+
+Windows are independent problems, so their studentised residuals pool exactly. Re-solve with the
+new values and repeat until every fitted standard deviation changes by less than ``tolerance``.
+A component whose redundancy ``sum (1 - h_i)`` is below ``min_redundancy`` (e.g. the process noise of
+a drive with almost no features) is not identifiable: it keeps its starting value and is reported.
+
+Optionally (``fit_velocity_bias``) a constant bias ``b`` of the measured body velocities is fitted
+with the variances: the mean between-factor residual per second, ``b <- b + median(e_k / tau_k)``
+after the leverage correction, where ``e_k`` (our ``[dp; dtheta]`` order) measures the motion the
+visual constraints added to the integrated velocities.
+
+Nothing here reads ground truth.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from core.datasets.base import Dataset
+from core.estimation import NoiseModel, motion_increment, repeated_rows
+from smoothers import graph as G
+from smoothers.graph import L, X
+
+MAD_TO_SIGMA = 1.4826  # sigma of a Gaussian / its median absolute deviation
+_GAUGE_SIGMA = 1e-6  # the prior holding each window's first pose
+_GTSAM_TO_OURS = np.array([3, 4, 5, 0, 1, 2])  # GTSAM row [dtheta; dp] -> our axis [dp; dtheta]
+COMPONENTS = ("q_px", "q_py", "q_pz", "q_rx", "q_ry", "q_rz", "pixel")
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """Settings of the fit (see the module docstring)."""
+
+    window: int = 40  # frames per window
+    max_iterations: int = 12
+    tolerance: float = 0.01  # largest relative change of a fitted standard deviation at convergence
+    min_redundancy: float = 20.0  # per component; below it the value is kept and reported
+    max_leverage: float = 0.95  # residual components with a larger leverage carry no information
+    huber_k: float = 2.8  # on the whitened stereo residual, as the smoother's default
+    fit_velocity_bias: bool = True
+    lm_iterations: int = 30
+
+    def __post_init__(self):
+        if self.window < 3:
+            raise ValueError(f"window must be at least 3 frames, got {self.window}")
+        if self.max_iterations < 1 or self.lm_iterations < 1:
+            raise ValueError("max_iterations and lm_iterations must be >= 1")
+        if not 0 < self.tolerance < 1 or not 0 < self.max_leverage < 1:
+            raise ValueError("tolerance and max_leverage must lie in (0, 1)")
+        if self.min_redundancy < 0 or not self.huber_k > 0:
+            raise ValueError("min_redundancy must be >= 0 and huber_k > 0")
+
+
+@dataclass
+class Calibration:
+    """The fitted noise model and how the fit went."""
+
+    noise: NoiseModel
+    converged: bool
+    iterations: int
+    redundancy: dict[str, float]  # per component, at the last iteration
+    identifiable: dict[str, bool]
+    history: list[dict] = field(default_factory=list)  # per iteration: process_noise, pixel_sigma, velocity_bias
+    windows: int = 0
+    windows_failed: int = 0
+    observations: int = 0  # stereo observations in the window graphs
+    outlier_fraction: float = 0.0  # of stereo residual components with |t| > 3 (a Gaussian has 0.27%)
+
+    def summary(self) -> dict:
+        n = self.noise
+        return {
+            "process_noise": list(n.process_noise), "pixel_sigma": n.pixel_sigma,
+            "velocity_bias": list(n.velocity_bias), "converged": self.converged, "iterations": self.iterations,
+            "redundancy": self.redundancy, "identifiable": self.identifiable, "windows": self.windows,
+            "windows_failed": self.windows_failed, "observations": self.observations,
+            "outlier_fraction": self.outlier_fraction,
+        }
+
+
+@dataclass
+class _Window:
+    """One window's data: its frames ``[start, stop)`` and the stereo rows it uses."""
+
+    dataset: Dataset
+    start: int
+    stop: int
+    frames: np.ndarray  # (n,) frame of each stereo row
+    ids: np.ndarray  # (n,) landmark id
+    z: np.ndarray  # (n, 4)
+    values: gtsam.Values | None = None  # the last solution (warm start)
+
+
+def _windows(dataset: Dataset, noise: NoiseModel, length: int) -> list[_Window]:
+    """Windows of ``length`` frames (the last one absorbs a short remainder) with their usable rows:
+    valid (disparity/depth gates), one per landmark and frame, landmarks seen at least twice."""
+    out = []
+    T = dataset.num_frames
+    starts = list(range(0, max(T - length // 2, 1), length))
+    for i, a in enumerate(starts):
+        b = starts[i + 1] if i + 1 < len(starts) else T
+        if b - a < 2:
+            continue
+        rows = np.arange(dataset.observations.frame_ptr[a], dataset.observations.frame_ptr[b])
+        ids = dataset.observations.landmark_ids[rows]
+        z = dataset.observations.pixels[rows]
+        fr = dataset.observations.frames_of_rows()[rows] if rows.size else np.zeros(0, dtype=np.int64)
+        ok = dataset.camera.valid(z, noise.min_disparity, noise.max_depth) if rows.size else np.zeros(0, bool)
+        keep = np.zeros(rows.size, dtype=bool)
+        for k in np.unique(fr):
+            sel = np.flatnonzero(fr == k)
+            keep[sel] = ok[sel] & ~repeated_rows(ids[sel], ok[sel])
+        ids, z, fr = ids[keep], z[keep], fr[keep]
+        uniq, counts = np.unique(ids, return_counts=True)
+        twice = np.isin(ids, uniq[counts >= 2])
+        out.append(_Window(dataset, a, b, fr[twice], ids[twice], z[twice]))
+    return out
+
+
+def _graph(w: _Window, noise: NoiseModel, huber_k: float) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    """The window's graph (prior, then between factors, then stereo factors: the row order the
+    statistics rely on) and its initial values (the last solution, else dead reckoning and the
+    triangulation at each landmark's first sighting)."""
+    ds = w.dataset
+    g = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    pose = np.eye(4)
+    g.add(gtsam.PriorFactorPose3(X(w.start), G.pose3(pose), gtsam.noiseModel.Isotropic.Sigma(6, _GAUGE_SIGMA)))
+    poses = {w.start: pose}
+    for k in range(w.start + 1, w.stop):
+        tau = float(ds.timestamps[k] - ds.timestamps[k - 1])
+        u = noise.corrected(ds.velocities[k - 1])
+        g.add(G.between_factor(k, u, tau, noise))
+        pose = pose @ motion_increment(u, tau)
+        poses[k] = pose
+    stereo = G.StereoFactory(ds.camera, noise.pixel_sigma, huber_k)
+    for k, lid, z in zip(w.frames, w.ids, w.z):
+        g.add(stereo(int(k), int(lid), z))
+    if w.values is not None:
+        return g, w.values
+    for k, T in poses.items():
+        values.insert(X(k), G.pose3(T))
+    first = np.unique(w.ids, return_index=True)[1]
+    world_T_cam = np.array([poses[int(k)] for k in w.frames[first]]) @ ds.camera.imu_T_cam
+    q = ds.camera.triangulate_camera(w.z[first])
+    m = np.einsum("nij,nj->ni", world_T_cam[:, :3, :3], q) + world_T_cam[:, :3, 3]
+    for lid, point in zip(w.ids[first], m):
+        values.insert(L(int(lid)), np.asarray(point, dtype=float))
+    return g, values
+
+
+def _leverages(gfg: gtsam.GaussianFactorGraph, rows: int) -> tuple[np.ndarray, np.ndarray]:
+    """Whitened residuals ``r`` (rows,) and leverages ``h`` (rows,) of a linearised graph:
+    ``h_i = a_i^T (A^T A)^-1 a_i`` from the sparse Jacobian (``sparseJacobian_``: 1-based
+    ``(i, j, value)`` triplets, the right-hand side ``b = -r`` in column ``ncols + 1``)."""
+    i, j, v = gfg.sparseJacobian_()
+    i, j = i.astype(np.int64) - 1, j.astype(np.int64) - 1
+    ncols = int(j.max())  # the b column is the last one
+    is_b = j == ncols
+    r = np.zeros(rows)
+    r[i[is_b]] = -v[is_b]
+    i, j, v = i[~is_b], j[~is_b], v[~is_b]
+    order = np.argsort(i, kind="stable")
+    i, j, v = i[order], j[order], v[order]
+    counts = np.bincount(i, minlength=rows)
+    width = int(counts.max())
+    slot = np.arange(i.size) - np.repeat(np.cumsum(counts) - counts, counts)
+    C = np.zeros((rows, width), dtype=np.int64)
+    V = np.zeros((rows, width))
+    C[i, slot], V[i, slot] = j, v
+    pairs = C[:, :, None] * ncols + C[:, None, :]
+    H = np.bincount(pairs.ravel(), weights=(V[:, :, None] * V[:, None, :]).ravel(), minlength=ncols * ncols)
+    cov = np.linalg.inv(H.reshape(ncols, ncols))
+    h = np.einsum("rp,rq,rpq->r", V, V, cov[C[:, :, None], C[:, None, :]])
+    return r, h
+
+
+def _studentised(w: _Window, noise: NoiseModel, cfg: CalibrationConfig):
+    """Solve one window; its between residuals (n-1, 6) in our axis order with their leverages, the
+    between residuals in per-second units, and the stereo residuals (3 n,) with leverages."""
+    g, initial = _graph(w, noise, cfg.huber_k)
+    sol = G.solve_batch(g, initial, "lm", cfg.lm_iterations, 1e-6, 1e-9)
+    w.values = sol
+    rows = 6 + 6 * (w.stop - w.start - 1) + 3 * w.ids.size
+    r, h = _leverages(g.linearize(sol), rows)
+    nb = w.stop - w.start - 1
+    rb = r[6: 6 + 6 * nb].reshape(nb, 6)[:, _GTSAM_TO_OURS]
+    hb = h[6: 6 + 6 * nb].reshape(nb, 6)[:, _GTSAM_TO_OURS]
+    tau = np.diff(w.dataset.timestamps[w.start: w.stop])
+    # the unwhitened residual per second: r * sqrt(tau q) / tau (GTSAM's error is measured ⊟ predicted)
+    per_second = -rb * np.sqrt(np.asarray(noise.process_noise) / tau[:, None])
+    return rb, hb, per_second, r[6 + 6 * nb:], h[6 + 6 * nb:]
+
+
+TRIM = 3.0  # robust_scale keeps |t| <= TRIM times the MAD scale
+# E[t^2 | |t| <= c] for a standard normal: 1 - 2 c phi(c) / (2 Phi(c) - 1)
+_TRIM_CONSISTENCY = 1.0 - 2.0 * TRIM * np.exp(-0.5 * TRIM**2) / np.sqrt(2 * np.pi) / math.erf(TRIM / np.sqrt(2.0))
+
+
+def robust_scale(t: np.ndarray) -> float:
+    """The standard deviation of the Gaussian core of ``t``: the root mean square of the values within
+    ``TRIM`` MAD-scales (``1.4826 median |t|``), corrected for the truncation of a normal at that point.
+    Outliers beyond it do not count; on Gaussian data it is nearly as efficient as the plain RMS."""
+    if not t.size:
+        return float("nan")
+    mad = MAD_TO_SIGMA * np.median(np.abs(t))
+    core = t[np.abs(t) <= TRIM * mad]
+    return float(np.sqrt(np.mean(core**2) / _TRIM_CONSISTENCY))
+
+
+def calibrate(datasets: list[Dataset], noise: NoiseModel = NoiseModel(), config: CalibrationConfig = CalibrationConfig(),
+              progress=None) -> Calibration:
+    """Fit ``process_noise``, ``pixel_sigma`` (and optionally ``velocity_bias``) of ``noise`` to the datasets,
+    pooled. ``progress``: a callable taking the number of windows solved, or None."""
+    windows = [w for ds in datasets for w in _windows(ds, noise, config.window)]
+    q = np.asarray(noise.process_noise, dtype=float).copy()
+    pixel = float(noise.pixel_sigma)
+    bias = np.asarray(noise.velocity_bias, dtype=float).copy()
+    history, converged, failed = [], False, 0
+    redundancy, outliers, identifiable = {}, 0.0, {c: False for c in COMPONENTS}
+    iteration = 0
+    for iteration in range(1, config.max_iterations + 1):
+        current = dataclasses.replace(noise, process_noise=tuple(q), pixel_sigma=pixel, velocity_bias=tuple(bias))
+        tb, hb_all, per_second, ts, hs_all = [], [], [], [], []
+        failed = 0
+        for w in windows:
+            try:
+                rb, hb, ps, rs, hs = _studentised(w, current, config)
+            except (RuntimeError, np.linalg.LinAlgError):
+                failed += 1
+                w.values = None
+                continue
+            tb.append((rb, hb)), per_second.append((ps, hb)), ts.append((rs, hs))
+            if progress is not None:
+                progress(1)
+        if not tb:
+            break
+        rb = np.concatenate([a for a, _ in tb]); hb = np.concatenate([b for _, b in tb])
+        rs = np.concatenate([a for a, _ in ts]); hs = np.concatenate([b for _, b in ts])
+        ps = np.concatenate([a for a, _ in per_second])
+        redundancy = {c: float(np.sum(1 - hb[:, a])) for a, c in enumerate(COMPONENTS[:6])}
+        redundancy["pixel"] = float(np.sum(1 - hs))
+        identifiable = {c: redundancy[c] >= config.min_redundancy for c in COMPONENTS}
+        scale = np.ones(7)
+        for a in range(6):
+            use = hb[:, a] < config.max_leverage
+            if identifiable[COMPONENTS[a]] and np.any(use):
+                scale[a] = robust_scale(rb[use, a] / np.sqrt(1 - hb[use, a]))
+        use = hs < config.max_leverage
+        t_pixel = rs[use] / np.sqrt(1 - hs[use])
+        if identifiable["pixel"] and t_pixel.size:
+            scale[6] = robust_scale(t_pixel)
+        outliers = float(np.mean(np.abs(t_pixel / scale[6]) > 3.0)) if t_pixel.size else 0.0
+        step_bias = np.zeros(6)
+        if config.fit_velocity_bias:
+            for a in range(6):
+                use = hb[:, a] < config.max_leverage
+                if identifiable[COMPONENTS[a]] and np.any(use):
+                    step_bias[a] = float(np.median(ps[use, a] / (1 - hb[use, a])))
+        q = q * scale[:6] ** 2
+        pixel = pixel * scale[6]
+        bias = bias + step_bias
+        history.append({"process_noise": q.tolist(), "pixel_sigma": pixel, "velocity_bias": bias.tolist()})
+        sigma_change = np.max(np.abs(scale - 1.0))
+        bias_change = np.max(np.abs(step_bias) / np.sqrt(q / np.median(np.diff(windows[0].dataset.timestamps))))
+        if sigma_change < config.tolerance and (not config.fit_velocity_bias or bias_change < config.tolerance):
+            converged = True
+            break
+    fitted = dataclasses.replace(noise, process_noise=tuple(float(v) for v in q), pixel_sigma=pixel,
+                                 velocity_bias=tuple(float(v) for v in bias))
+    return Calibration(fitted, converged, iteration, redundancy, identifiable, history, len(windows), failed,
+                       int(sum(w.ids.size for w in windows)), outliers)

@@ -1,0 +1,114 @@
+"""Ground-truth pose files: KITTI odometry and TUM formats, partial coverage, pick-up beside the data,
+and one-line errors for bad files."""
+
+import numpy as np
+import pytest
+
+from bench import files, metrics
+from bench.cli import main
+from conftest import real_file
+from core import se3
+from core.datasets import DatasetError, load, synthetic
+from core.datasets.truth import attach
+
+
+def kitti_lines(dataset, poses) -> str:
+    """``cam0_0_T_cam0_k`` of IMU poses ``world_T_imu`` (world = IMU at frame 0), 12 numbers per line."""
+    cam = dataset.camera
+    cam0 = cam.cam_T_imu @ se3.inverse(poses[0]) @ poses @ cam.imu_T_cam
+    return "\n".join(" ".join(f"{v:.12e}" for v in T[:3].ravel()) for T in cam0) + "\n"
+
+
+def test_kitti_poses_become_world_T_imu_and_may_cover_the_first_frames(tmp_path, small_drive):
+    path = tmp_path / "poses.txt"
+    path.write_text(kitti_lines(small_drive, small_drive.gt_world_T_imu[:100]))
+    ds = attach(small_drive, path)
+    assert np.array_equal(ds.gt_frames, np.arange(100))
+    np.testing.assert_allclose(ds.gt_world_T_imu, small_drive.gt_world_T_imu[:100], atol=1e-9)
+    assert ds.truth == "ground truth: KITTI poses (poses.txt), 100 of 120 frames"
+    assert ds.statistics()["ground_truth"] == ds.truth
+
+
+def test_tum_poses_are_matched_by_timestamp_and_start_at_the_first_imu_pose(tmp_path, small_drive):
+    G = se3.exp(np.array([5.0, -2.0, 1.0, 0.1, -0.2, 0.3]))  # the truth in some other world frame
+    every_other = np.arange(0, small_drive.num_frames, 2)
+    path = tmp_path / "truth.tum"
+    files.write_tum(path, small_drive.timestamps[every_other] + 0.004, G @ small_drive.gt_world_T_imu[every_other])
+    ds = attach(small_drive, path)
+    assert np.array_equal(ds.gt_frames, every_other)
+    np.testing.assert_allclose(ds.gt_world_T_imu, small_drive.gt_world_T_imu[every_other], atol=1e-7)
+    assert "TUM poses" in ds.truth and "60 of 120 frames" in ds.truth
+
+
+def test_truth_beside_the_file_is_picked_up_and_scores_the_covered_frames(tmp_path, small_drive):
+    data = tmp_path / "drive.npz"
+    synthetic.save(small_drive, data)
+    (tmp_path / "drive_gt_poses.txt").write_text(kitti_lines(small_drive, small_drive.gt_world_T_imu[:90]))
+    ds = load(data)
+    assert ds.gt_frames.size == 90 and "drive_gt_poses.txt" in ds.truth
+    assert np.array_equal(ds.initial_world_T_imu, np.eye(4))  # the truth does not start the estimators
+    est = type("E", (), {"world_T_imu": small_drive.gt_world_T_imu, "smoothed_world_T_imu": None, "pose_cov": None,
+                         "landmark_ids": np.zeros(0, int)})()
+    assert metrics.truth_metrics(ds, est)["ate_m"] < 1e-8
+    sub = load(data, frame_range=(80, 120))
+    assert np.array_equal(sub.gt_frames, np.arange(10)) and "10 of 40 frames" in sub.truth
+
+
+BAD = {
+    "not numbers": ("1 0 0 0 0 1 0 0 0 0 1 x\n", "not a row of numbers"),
+    "wrong width": ("1 2 3 4 5\n", "5 numbers per line"),
+    "ragged": ("1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0\n", "3 numbers where the first line has 12"),
+    "nan": ("1 0 0 0 0 1 0 0 0 0 1 nan\n", "NaN or inf"),
+    "not a rotation": ("2 0 0 0 0 1 0 0 0 0 1 0\n", "not a rotation"),
+    "too many poses": ("1 0 0 0 0 1 0 0 0 0 1 0\n" * 121, "121 poses but the data has 120 frames"),
+    "no stamp matches": ("1000.0 0 0 0 0 0 0 1\n1000.1 0 0 0 0 0 0 1\n", "no timestamp lies within"),
+    "bad quaternion": ("0.0 0 0 0 0 0 0 2\n", "norm 2"),
+    "decreasing stamps": ("0.2 0 0 0 0 0 0 1\n0.1 0 0 0 0 0 0 1\n", "not strictly increasing"),
+    "empty": ("# nothing\n", "no poses"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_bad_truth_files_are_one_line_errors(tmp_path, small_drive, case):
+    text, message = BAD[case]
+    path = tmp_path / "bad.txt"
+    path.write_text(text)
+    with pytest.raises(DatasetError, match=message):
+        attach(small_drive, path)
+
+
+def test_cli_bad_truth_exits_2_with_one_line_and_writes_nothing(tmp_path, capsys):
+    bad = tmp_path / "bad.txt"
+    bad.write_text("1 2 3\n")
+    out = tmp_path / "out"
+    code = main(["run", "synthetic-small", "--backend", "deadreckon", "--truth", str(bad), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "3 numbers per line" in err and not out.exists()
+    assert main(["datasets", "--check", "synthetic-small", "--truth", str(tmp_path / "missing.txt")]) == 2
+
+
+def test_cli_run_scores_against_named_truth(tmp_path, capsys, small_drive):
+    path = tmp_path / "truth.txt"
+    path.write_text(kitti_lines(small_drive, small_drive.gt_world_T_imu))
+    data = tmp_path / "small.npz"
+    synthetic.save(small_drive, data)
+    code = main(["run", str(data), "--backend", "deadreckon", "--truth", str(path), "--out", str(tmp_path / "o")])
+    out = capsys.readouterr().out
+    assert code == 0 and "against the ground truth: KITTI poses (truth.txt), 120 of 120 frames: ATE" in out
+
+
+@pytest.mark.parametrize("stem, frames", [("0020", 1104), ("0027", 1106)])
+def test_real_truth_is_in_the_imu_frame_of_frame_0(stem, frames):
+    """The course files' KITTI poses, turned into ``world_T_imu``: 60 frames of dead reckoning (no
+    fitting, no alignment) stay within 30% of the distance travelled (0027's velocity bias makes 16%);
+    a wrong composition (camera axes for IMU axes) turns the path by 90 degrees, an error of ~140%."""
+    real_file(f"{stem}_gt_poses.txt")
+    ds = load(real_file(f"{stem}.npz"))
+    assert ds.truth == f"ground truth: KITTI poses ({stem}_gt_poses.txt), 1101 of {frames} frames"
+    pose, path = np.eye(4), []
+    for k in range(1, 60):
+        pose = pose @ se3.exp((ds.timestamps[k] - ds.timestamps[k - 1]) * ds.velocities[k - 1])
+        path.append(pose[:3, 3])
+    travelled = metrics.travelled(ds.gt_world_T_imu[:60])[-1]
+    error = np.linalg.norm(np.array(path) - ds.gt_world_T_imu[1:60, :3, 3], axis=1).max()
+    assert travelled > 10.0 and error < 0.3 * travelled, (travelled, error)
