@@ -8,11 +8,11 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from bench.config import _toml_value
+from bench.config import toml_value
 from bench.files import staged_file
 from core.datasets import Dataset
 from core.estimation import NoiseModel
-from smoothers.calibration import COMPONENTS, Calibration, CalibrationConfig, _windows, calibrate
+from smoothers.calibration import COMPONENTS, Calibration, CalibrationConfig, calibrate, window_count
 
 
 def settings(window: int | None = None, velocity_bias: bool = True) -> CalibrationConfig:
@@ -30,8 +30,7 @@ def settings(window: int | None = None, velocity_bias: bool = True) -> Calibrati
 def fit(loaded: list[Dataset], noise: NoiseModel, config: CalibrationConfig, progress: bool | None = None) -> Calibration:
     """The fit with a progress bar (window solves) on a terminal."""
     show = sys.stderr.isatty() if progress is None else progress
-    windows = sum(len(_windows(d, noise, config.window)) for d in loaded)
-    with tqdm(total=windows * config.max_iterations, desc="calibrate", unit="window", disable=not show, leave=False) as bar:
+    with tqdm(total=window_count(loaded, config) * config.max_iterations, desc="calibrate", unit="window", disable=not show, leave=False) as bar:
         return calibrate(loaded, noise, config, progress=bar.update)
 
 
@@ -39,11 +38,11 @@ def describe(result: Calibration) -> str:
     """What was fitted, and whether the fit converged and every value was identifiable."""
     n = result.noise
     lines = [
-        f"process_noise = {_toml_value(tuple(float(f'{v:.4g}') for v in n.process_noise))}  # [dp; dtheta], m^2/s and rad^2/s",
+        f"process_noise = {toml_value(tuple(float(f'{v:.4g}') for v in n.process_noise))}  # [dp; dtheta], m^2/s and rad^2/s",
         f"pixel_sigma   = {n.pixel_sigma:.4g}  # px",
     ]
     if any(n.velocity_bias):
-        lines.append(f"velocity_bias = {_toml_value(tuple(float(f'{v:.4g}') for v in n.velocity_bias))}  # [v; w], m/s and rad/s")
+        lines.append(f"velocity_bias = {toml_value(tuple(float(f'{v:.4g}') for v in n.velocity_bias))}  # [v; w], m/s and rad/s")
     state = "converged" if result.converged else "did NOT converge"
     lines.append(f"{state} after {result.iterations} iteration(s); {result.windows} windows "
                  f"({result.windows_failed} failed), {result.observations} stereo observations, "
@@ -57,10 +56,10 @@ def describe(result: Calibration) -> str:
 def toml_text(result: Calibration, names: list[str]) -> str:
     n = result.noise
     lines = [f"# vislam calibrate {' '.join(names)}", "# " + describe(result).replace("\n", "\n# "), "[noise]",
-             f"process_noise = {_toml_value(tuple(float(v) for v in n.process_noise))}",
-             f"pixel_sigma = {_toml_value(float(n.pixel_sigma))}"]
+             f"process_noise = {toml_value(tuple(float(v) for v in n.process_noise))}",
+             f"pixel_sigma = {toml_value(float(n.pixel_sigma))}"]
     if any(n.velocity_bias):
-        lines.append(f"velocity_bias = {_toml_value(tuple(float(v) for v in n.velocity_bias))}")
+        lines.append(f"velocity_bias = {toml_value(tuple(float(v) for v in n.velocity_bias))}")
     return "\n".join(lines) + "\n"
 
 

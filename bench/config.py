@@ -33,8 +33,9 @@ STEP_S = 0.1  # the course data's 10 Hz: course values are per step, ours per se
 PRESETS = {
     # Tuned on the synthetic drives: the generator's own noise densities.
     "default": RunConfig(),
-    # Real course files (0022, 0027, 03): chi-square rejections near 5%, NIS/dof 0.6-0.8.
-    "real": RunConfig(noise=NoiseModel(process_noise=(0.1, 0.05, 0.05, 1e-4, 1e-4, 1e-4), pixel_sigma=1.5)),
+    # The course files: `vislam calibrate 0020.npz 0022.npz 0027.npz 03.npz` pooled (converged in 5
+    # iterations). Its velocity bias is left out: a bias belongs to one drive (fit it per file, or bench --calibrate).
+    "real": RunConfig(noise=NoiseModel(process_noise=(0.057, 0.0245, 0.0205, 1.35e-4, 1.15e-4, 1.07e-4), pixel_sigma=0.64)),
     # The course write-ups' values: landmark prior 5e-3 I, pose prior 1e-3 I, pixel variance 100,
     # process noise diag(0.1, 0.01, 0.01, 1e-5, 1e-5, 1e-4) per 0.1 s step.
     "course": RunConfig(
@@ -119,7 +120,7 @@ def from_args(args) -> RunConfig:
     return config
 
 
-def _toml_value(v) -> str:
+def toml_value(v) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, (int, float)):
@@ -127,7 +128,7 @@ def _toml_value(v) -> str:
     if isinstance(v, str):
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(v, (tuple, list)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
     raise TypeError(f"cannot write {type(v).__name__} to TOML")
 
 
@@ -139,7 +140,7 @@ def to_toml(config: RunConfig) -> str:
         for f in dataclasses.fields(getattr(config, section.name)):
             value = getattr(getattr(config, section.name), f.name)
             if value is not None:
-                lines.append(f"{f.name} = {_toml_value(value)}")
+                lines.append(f"{f.name} = {toml_value(value)}")
         lines.append("")
     return "\n".join(lines)
 

@@ -94,7 +94,7 @@ def warn_if_gated(name: str, backend: str, stats: dict) -> None:
     total = stats.get("observations", 0)
     if total and gated / total > GATED_WARNING:
         log.warning("%s %s: the outlier gate rejected %.0f%% of the observations; the noise model looks too tight "
-                    "for this data (the course files want --preset real)", name, backend, 100 * gated / total)
+                    "for this data (fit one with vislam calibrate)", name, backend, 100 * gated / total)
 
 
 def frame_ms(seconds: np.ndarray) -> dict:

@@ -19,13 +19,16 @@ variance of its ``t_i`` (:func:`robust_scale`: outliers and the Huber tail do no
 
 Windows are independent problems, so their studentised residuals pool exactly. Re-solve with the
 new values and repeat until every fitted standard deviation changes by less than ``tolerance``.
-A component whose redundancy ``sum (1 - h_i)`` is below ``min_redundancy`` (e.g. the process noise of
-a drive with almost no features) is not identifiable: it keeps its starting value and is reported.
+A component whose redundancy ``sum (1 - h_i)`` at the starting values is below ``min_redundancy`` (e.g.
+the process noise of a drive with almost no features) is not identifiable: it keeps its starting
+value and is reported.
 
-Optionally (``fit_velocity_bias``) a constant bias ``b`` of the measured body velocities is fitted
-with the variances: the mean between-factor residual per second, ``b <- b + median(e_k / tau_k)``
-after the leverage correction, where ``e_k`` (our ``[dp; dtheta]`` order) measures the motion the
-visual constraints added to the integrated velocities.
+With ``fit_velocity_bias`` (the default) a constant bias ``b`` of the measured body velocities is
+fitted with the variances: ``b <- b + median(e_k / tau_k)``, where the between-factor residual
+``e_k`` (our ``[dp; dtheta]`` order) is the motion the visual constraints took away from the
+integrated velocities. The window solutions absorb part of a bias, so each step under-corrects and
+the iteration approaches the fixed point from one side (dividing by ``1 - h`` overshoots and
+oscillates on drives with few features).
 
 Nothing here reads ground truth.
 """
@@ -55,8 +58,12 @@ class CalibrationConfig:
     """Settings of the fit (see the module docstring)."""
 
     window: int = 40  # frames per window
-    max_iterations: int = 12
+    max_iterations: int = 30
     tolerance: float = 0.01  # largest relative change of a fitted standard deviation at convergence
+    # ... or in standard errors of the value (a bias always). The bias iteration under-corrects by the
+    # fraction the windows absorb (up to ~0.9 with few features), so what remains is below ~10 steps:
+    # half a standard error at most.
+    se_tolerance: float = 0.05
     min_redundancy: float = 20.0  # per component; below it the value is kept and reported
     max_leverage: float = 0.95  # residual components with a larger leverage carry no information
     huber_k: float = 2.8  # on the whitened stereo residual, as the smoother's default
@@ -68,8 +75,8 @@ class CalibrationConfig:
             raise ValueError(f"window must be at least 3 frames, got {self.window}")
         if self.max_iterations < 1 or self.lm_iterations < 1:
             raise ValueError("max_iterations and lm_iterations must be >= 1")
-        if not 0 < self.tolerance < 1 or not 0 < self.max_leverage < 1:
-            raise ValueError("tolerance and max_leverage must lie in (0, 1)")
+        if not 0 < self.tolerance < 1 or not 0 < self.se_tolerance < 1 or not 0 < self.max_leverage < 1:
+            raise ValueError("tolerance, se_tolerance and max_leverage must lie in (0, 1)")
         if self.min_redundancy < 0 or not self.huber_k > 0:
             raise ValueError("min_redundancy must be >= 0 and huber_k > 0")
 
@@ -113,16 +120,24 @@ class _Window:
     values: gtsam.Values | None = None  # the last solution (warm start)
 
 
+def window_count(datasets: list[Dataset], config: CalibrationConfig) -> int:
+    """How many window solves one iteration of :func:`calibrate` makes (for a progress bar)."""
+    return sum(len(_starts(ds.num_frames, config.window)) for ds in datasets)
+
+
+def _starts(T: int, length: int) -> list[int]:
+    """First frames of the windows: every ``length`` frames, the last window absorbing a short remainder."""
+    return list(range(0, max(T - length // 2, 1), length))
+
+
 def _windows(dataset: Dataset, noise: NoiseModel, length: int) -> list[_Window]:
     """Windows of ``length`` frames (the last one absorbs a short remainder) with their usable rows:
     valid (disparity/depth gates), one per landmark and frame, landmarks seen at least twice."""
     out = []
     T = dataset.num_frames
-    starts = list(range(0, max(T - length // 2, 1), length))
+    starts = _starts(T, length)
     for i, a in enumerate(starts):
         b = starts[i + 1] if i + 1 < len(starts) else T
-        if b - a < 2:
-            continue
         rows = np.arange(dataset.observations.frame_ptr[a], dataset.observations.frame_ptr[b])
         ids = dataset.observations.landmark_ids[rows]
         z = dataset.observations.pixels[rows]
@@ -230,62 +245,85 @@ def robust_scale(t: np.ndarray) -> float:
     return float(np.sqrt(np.mean(core**2) / _TRIM_CONSISTENCY))
 
 
+@dataclass
+class _Residuals:
+    """One iteration's studentised statistics, pooled over the windows."""
+
+    between: np.ndarray  # (n, 6) whitened between residuals, our axis order
+    between_leverage: np.ndarray  # (n, 6)
+    per_second: np.ndarray  # (n, 6) the same residuals in velocity units (bias estimate)
+    pixel: np.ndarray  # (m,) whitened stereo residual components
+    pixel_leverage: np.ndarray  # (m,)
+
+    def redundancy(self) -> dict[str, float]:
+        out = {c: float(np.sum(1 - self.between_leverage[:, a])) for a, c in enumerate(COMPONENTS[:6])}
+        out["pixel"] = float(np.sum(1 - self.pixel_leverage))
+        return out
+
+
+def _solve_windows(windows: list[_Window], noise: NoiseModel, config: CalibrationConfig, progress) -> tuple[_Residuals | None, int]:
+    """Every window solved with ``noise``; the pooled residuals and the number of windows that failed."""
+    parts, failed = [], 0
+    for w in windows:
+        try:
+            parts.append(_studentised(w, noise, config))
+        except (RuntimeError, np.linalg.LinAlgError):  # an indeterminate window: left out this iteration
+            failed += 1
+            w.values = None
+        if progress is not None:
+            progress(1)
+    if not parts:
+        return None, failed
+    return _Residuals(*(np.concatenate(arrays) for arrays in zip(*parts))), failed
+
+
 def calibrate(datasets: list[Dataset], noise: NoiseModel = NoiseModel(), config: CalibrationConfig = CalibrationConfig(),
               progress=None) -> Calibration:
-    """Fit ``process_noise``, ``pixel_sigma`` (and optionally ``velocity_bias``) of ``noise`` to the datasets,
-    pooled. ``progress``: a callable taking the number of windows solved, or None."""
+    """Fit ``process_noise``, ``pixel_sigma`` and ``velocity_bias`` of ``noise`` to the datasets, pooled
+    (module docstring). ``progress``: a callable taking the number of windows solved, or None."""
     windows = [w for ds in datasets for w in _windows(ds, noise, config.window)]
     q = np.asarray(noise.process_noise, dtype=float).copy()
     pixel = float(noise.pixel_sigma)
     bias = np.asarray(noise.velocity_bias, dtype=float).copy()
+    step_s = float(np.median(np.concatenate([np.diff(ds.timestamps) for ds in datasets])))
     history, converged, failed = [], False, 0
     redundancy, outliers, identifiable = {}, 0.0, {c: False for c in COMPONENTS}
     iteration = 0
     for iteration in range(1, config.max_iterations + 1):
         current = dataclasses.replace(noise, process_noise=tuple(q), pixel_sigma=pixel, velocity_bias=tuple(bias))
-        tb, hb_all, per_second, ts, hs_all = [], [], [], [], []
-        failed = 0
-        for w in windows:
-            try:
-                rb, hb, ps, rs, hs = _studentised(w, current, config)
-            except (RuntimeError, np.linalg.LinAlgError):
-                failed += 1
-                w.values = None
-                continue
-            tb.append((rb, hb)), per_second.append((ps, hb)), ts.append((rs, hs))
-            if progress is not None:
-                progress(1)
-        if not tb:
+        res, failed = _solve_windows(windows, current, config, progress)
+        if res is None:
             break
-        rb = np.concatenate([a for a, _ in tb]); hb = np.concatenate([b for _, b in tb])
-        rs = np.concatenate([a for a, _ in ts]); hs = np.concatenate([b for _, b in ts])
-        ps = np.concatenate([a for a, _ in per_second])
-        redundancy = {c: float(np.sum(1 - hb[:, a])) for a, c in enumerate(COMPONENTS[:6])}
-        redundancy["pixel"] = float(np.sum(1 - hs))
-        identifiable = {c: redundancy[c] >= config.min_redundancy for c in COMPONENTS}
-        scale = np.ones(7)
+        redundancy = res.redundancy()
+        if iteration == 1:  # judged once, at the starting values: a redundancy depends on the weights
+            identifiable = {c: redundancy[c] >= config.min_redundancy for c in COMPONENTS}
+        scale, step_bias = np.ones(7), np.zeros(6)
         for a in range(6):
-            use = hb[:, a] < config.max_leverage
+            use = res.between_leverage[:, a] < config.max_leverage
             if identifiable[COMPONENTS[a]] and np.any(use):
-                scale[a] = robust_scale(rb[use, a] / np.sqrt(1 - hb[use, a]))
-        use = hs < config.max_leverage
-        t_pixel = rs[use] / np.sqrt(1 - hs[use])
+                scale[a] = robust_scale(res.between[use, a] / np.sqrt(1 - res.between_leverage[use, a]))
+                if config.fit_velocity_bias:
+                    step_bias[a] = float(np.median(res.per_second[use, a]))
+        use = res.pixel_leverage < config.max_leverage
+        t_pixel = res.pixel[use] / np.sqrt(1 - res.pixel_leverage[use])
         if identifiable["pixel"] and t_pixel.size:
             scale[6] = robust_scale(t_pixel)
         outliers = float(np.mean(np.abs(t_pixel / scale[6]) > 3.0)) if t_pixel.size else 0.0
-        step_bias = np.zeros(6)
-        if config.fit_velocity_bias:
-            for a in range(6):
-                use = hb[:, a] < config.max_leverage
-                if identifiable[COMPONENTS[a]] and np.any(use):
-                    step_bias[a] = float(np.median(ps[use, a] / (1 - hb[use, a])))
-        q = q * scale[:6] ** 2
-        pixel = pixel * scale[6]
-        bias = bias + step_bias
+        q, pixel, bias = q * scale[:6] ** 2, pixel * scale[6], bias + step_bias
+        for a, c in enumerate(COMPONENTS[:6]):  # what the data cannot tell keeps its starting value
+            if not identifiable[c]:
+                q[a], bias[a] = noise.process_noise[a], noise.velocity_bias[a]
+        if not identifiable["pixel"]:
+            pixel = float(noise.pixel_sigma)
         history.append({"process_noise": q.tolist(), "pixel_sigma": pixel, "velocity_bias": bias.tolist()})
-        sigma_change = np.max(np.abs(scale - 1.0))
-        bias_change = np.max(np.abs(step_bias) / np.sqrt(q / np.median(np.diff(windows[0].dataset.timestamps))))
-        if sigma_change < config.tolerance and (not config.fit_velocity_bias or bias_change < config.tolerance):
+        # converged: every step is below `tolerance` (relative, for a standard deviation) or below
+        # `se_tolerance` of the value's standard error; with redundancy r that is sqrt(1 / (2 r))
+        # relative for a standard deviation and sqrt(q / (tau r)) for a bias (the mean of r steps)
+        r = np.maximum([redundancy[c] for c in COMPONENTS], 1.0)
+        sigma_steps = np.abs(scale - 1.0)
+        sigma_done = (sigma_steps < config.tolerance) | (sigma_steps < config.se_tolerance * np.sqrt(1 / (2 * r)))
+        bias_done = np.abs(step_bias) < config.se_tolerance * np.sqrt(q / (step_s * r[:6]))
+        if np.all(sigma_done) and np.all(bias_done):
             converged = True
             break
     fitted = dataclasses.replace(noise, process_noise=tuple(float(v) for v in q), pixel_sigma=pixel,

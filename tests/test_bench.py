@@ -17,7 +17,7 @@ KEYS_COMPARISON = {"traj_rmse_m", "traj_max_m", "landmark_median_m", "landmark_w
 @pytest.fixture(scope="module")
 def bench_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench") / "run"
-    assert main(["bench", "synthetic-small", "--max-frames", "80", "--out", str(out), "--jobs", "2"]) == 0
+    assert main(["bench", "synthetic-small", "--max-frames", "80", "--out", str(out), "--jobs", "2", "--calibrate"]) == 0
     return out
 
 
@@ -31,6 +31,16 @@ def test_metrics_json_has_the_contract_keys(bench_dir):
         assert m["ate_m"] is not None and m["peak_rss_mb"] > 0
     assert KEYS_COMPARISON <= set(d["comparison"])
     assert 0.0 <= d["comparison"]["landmark_within_3sigma"] <= 1.0
+
+
+def test_calibrated_bench_records_and_uses_the_fitted_noise(bench_dir):
+    summary = json.loads((bench_dir / "metrics.json").read_text())
+    fit = summary["datasets"]["synthetic-small"]["calibration"]
+    assert summary["calibrated"] and len(fit["process_noise"]) == 6 and fit["pixel_sigma"] > 0
+    run = json.loads((bench_dir / "synthetic-small" / "isam2_run.json").read_text())
+    assert run["config"]["noise"]["pixel_sigma"] == fit["pixel_sigma"]
+    assert "Noise fitted from the data" in (bench_dir / "report.md").read_text()
+    assert (bench_dir / "synthetic-small" / "noise.toml").is_file()
 
 
 def test_metrics_are_what_the_written_files_give(bench_dir):

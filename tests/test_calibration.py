@@ -1,0 +1,102 @@
+"""`vislam calibrate`: leverages against a dense hat matrix, the robust scale, and recovery of the
+known noise of synthetic drives."""
+
+import gtsam
+import numpy as np
+import pytest
+
+from bench.cli import main
+from core.datasets import synthetic
+from core.estimation import NoiseModel
+from smoothers.calibration import CalibrationConfig, _leverages, calibrate, robust_scale
+from smoothers.graph import L, X
+
+
+def test_leverages_equal_the_dense_hat_matrix():
+    """``h = diag(A (A^T A)^-1 A^T)`` and ``r = -b`` from the sparse triplets, against the dense Jacobian."""
+    rng = np.random.default_rng(0)
+    g, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    g.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 0.1)))
+    values.insert(X(0), gtsam.Pose3())
+    K = gtsam.Cal3_S2Stereo(500.0, 500.0, 0.0, 320.0, 240.0, 0.5)
+    for k in range(1, 4):
+        step = gtsam.Pose3(gtsam.Rot3.Rodrigues(*(0.01 * rng.normal(size=3))), np.array([1.0, 0.1, 0.0]))
+        g.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), step, gtsam.noiseModel.Diagonal.Sigmas(rng.uniform(0.05, 0.2, 6))))
+        values.insert(X(k), gtsam.Pose3(gtsam.Rot3(), np.array([k * 1.1, 0.0, 0.0])))
+    for j in range(5):
+        point = np.array([rng.uniform(2, 6), rng.uniform(-2, 2), 10.0 + j])
+        values.insert(L(j), point)
+        for k in range(4):
+            z = gtsam.StereoCamera(values.atPose3(X(k)), K).project(point)
+            meas = gtsam.StereoPoint2(z.uL() + rng.normal(), z.uR() + rng.normal(), z.v() + rng.normal())
+            g.add(gtsam.GenericStereoFactor3D(meas, gtsam.noiseModel.Isotropic.Sigma(3, 1.0), X(k), L(j), K))
+    gfg = g.linearize(values)
+    rows = 6 + 3 * 6 + 5 * 4 * 3
+    r, h = _leverages(gfg, rows)
+    A, b = gfg.jacobian()
+    np.testing.assert_allclose(r, -b, atol=1e-12)
+    np.testing.assert_allclose(h, np.diag(A @ np.linalg.solve(A.T @ A, A.T)), atol=1e-9)
+    assert np.isclose(h.sum(), A.shape[1])  # the trace of the hat matrix: the number of unknowns
+
+
+def test_robust_scale_ignores_outliers():
+    t = np.random.default_rng(0).normal(size=20000)
+    assert abs(robust_scale(t) - 1.0) < 0.02
+    t[:1000] = 50.0  # 5% gross outliers: the RMS becomes 11
+    assert abs(robust_scale(t) - 1.0) < 0.05 < np.sqrt(np.mean(t**2)) - 1.0
+
+
+# A drive whose velocity noise is large against what the cameras resolve per frame, so that every
+# component keeps a redundancy of ~60% of the frames or more, and with a bias on every axis.
+DENSITY = (0.1, 0.05, 0.05, 0.003, 0.003, 0.003)
+BIAS = (0.05, 0.02, -0.02, 0.002, -0.002, 0.003)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_calibration_recovers_the_noise_of_synthetic_drives(seed):
+    """Each fitted variance within 4 standard errors of the truth: a variance estimated with redundancy
+    ``r`` has a relative standard error ``sqrt(2 / r)`` (chi-square with r dof); 4 of them keep the 21
+    checks (3 seeds x 7 components) from a false alarm with probability > 99.9%. The bias within 4
+    standard errors of a mean, ``sqrt(q / (tau r))`` per second."""
+    cfg = synthetic.preset("default", seed=seed, frames=1000, landmarks_per_m=0.5, velocity_noise_density=DENSITY,
+                           velocity_bias=BIAS)
+    cal = calibrate([synthetic.generate(cfg)], NoiseModel(), CalibrationConfig())
+    assert cal.converged and cal.windows_failed == 0
+    true_q = np.square(DENSITY)
+    components = ["q_px", "q_py", "q_pz", "q_rx", "q_ry", "q_rz"]
+    r = np.array([cal.redundancy[c] for c in components])
+    assert np.all(r > 400)
+    q = np.array(cal.noise.process_noise)
+    assert np.all(np.abs(q / true_q - 1) < 4 * np.sqrt(2 / r)), (q / true_q, r)
+    assert abs(cal.noise.pixel_sigma - 1.0) < 4 * np.sqrt(1 / (2 * cal.redundancy["pixel"])) + 0.01
+    tau = 1.0 / cfg.rate_hz
+    np.testing.assert_array_less(np.abs(np.array(cal.noise.velocity_bias) - BIAS), 4 * np.sqrt(true_q / (tau * r)))
+
+
+def test_a_wrong_starting_noise_ends_at_the_same_fit(small_drive):
+    """The fit is a fixed point of the data, not of where it starts: from 10x off in every value, the
+    values the data tell agree within one standard error of the fit itself (sqrt(2 / r) relative for a
+    variance with redundancy r); those it cannot tell keep their starting values."""
+    start = NoiseModel(process_noise=tuple(10 * v for v in NoiseModel().process_noise), pixel_sigma=3.0)
+    a, b = (calibrate([small_drive], s, CalibrationConfig()) for s in (NoiseModel(), start))
+    for i, c in enumerate(["q_px", "q_py", "q_pz", "q_rx", "q_ry", "q_rz"]):
+        if a.identifiable[c] and b.identifiable[c]:
+            assert abs(b.noise.process_noise[i] / a.noise.process_noise[i] - 1) < np.sqrt(2 / a.redundancy[c]), c
+        for fit, s in ((a, NoiseModel()), (b, start)):
+            if not fit.identifiable[c]:
+                assert fit.noise.process_noise[i] == s.process_noise[i]
+    assert sum(a.identifiable.values()) >= 5
+    assert abs(b.noise.pixel_sigma / a.noise.pixel_sigma - 1) < np.sqrt(1 / (2 * a.redundancy["pixel"]))
+
+
+def test_cli_calibrate_writes_a_config_that_run_takes(tmp_path, capsys):
+    out = tmp_path / "noise.toml"
+    code = main(["calibrate", "synthetic-small", "--out", str(out)])
+    text = capsys.readouterr().out
+    assert code in (0, 1) and "pixel_sigma" in text and out.exists()
+    assert main(["dump-config", "--config", str(out)]) == 0
+    dumped = capsys.readouterr().out
+    fitted = [line for line in out.read_text().splitlines() if line.startswith("pixel_sigma")][0]
+    assert fitted in dumped
+    assert main(["calibrate", "synthetic-small", "--out", str(out), "--truth", str(out)]) == 2
