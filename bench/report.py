@@ -42,12 +42,14 @@ def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:
                                    "landmark median [m]", "landmarks d²≤9", "common landmarks"], comp),
     ]
     fitted = [[name, " ".join(f"{v:.3g}" for v in c["process_noise"]), f"{c['pixel_sigma']:.3g}",
+               " ".join(f"{v:.3g}" for v in c["velocity_bias"]),
                "yes" if c["converged"] else "NO", _f(c["iterations"]),
                ", ".join(k for k, ok in c["identifiable"].items() if not ok) or "—"]
               for name, d in summary["datasets"].items() if (c := d.get("calibration"))]
     if fitted:
         tabs.insert(1, ("Noise fitted from the data (vislam calibrate)",
-                        ["dataset", "process noise [dp; dθ] (m²/s, rad²/s)", "pixel σ [px]", "converged", "iterations",
+                        ["dataset", "process noise [dp; dθ] (m²/s, rad²/s)", "pixel σ [px]",
+                         "velocity bias [v; ω] (m/s, rad/s)", "converged", "iterations",
                          "not identifiable"], fitted))
     return tabs
 
@@ -64,7 +66,7 @@ NOTES = [
 
 def preamble(summary: dict) -> str:
     linearisation = summary.get("config", {}).get("ekf", {}).get("linearisation", "standard")
-    noise = ("the noise of each dataset fitted from its own data (its noise.toml)" if summary.get("calibrated")
+    noise = ("each dataset's noise fitted from its own data, in its noise.toml" if summary.get("calibrated")
              else "resolved values in config.toml")
     return (f"Configuration preset '{summary.get('preset', 'default')}', EKF linearisation '{linearisation}' "
             f"({noise}), {summary['machine']['cpus']} CPUs.")

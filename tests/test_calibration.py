@@ -100,3 +100,22 @@ def test_cli_calibrate_writes_a_config_that_run_takes(tmp_path, capsys):
     fitted = [line for line in out.read_text().splitlines() if line.startswith("pixel_sigma")][0]
     assert fitted in dumped
     assert main(["calibrate", "synthetic-small", "--out", str(out), "--truth", str(out)]) == 2
+
+
+@pytest.mark.parametrize("backend", ["deadreckon", "ekf", "isam2"])
+def test_every_backend_integrates_the_velocities_less_the_bias(backend):
+    """Noise-free velocities with a known bias: with ``velocity_bias`` set to it, every backend's
+    trajectory is the truth; without it, dead reckoning drifts (so the check can fail)."""
+    import dataclasses
+
+    from bench import config, runner
+
+    cfg = synthetic.preset("small", frames=60, pixel_sigma=0.0, velocity_noise_density=(0.0,) * 6, velocity_bias=BIAS)
+    drive = synthetic.generate(cfg)
+    run = dataclasses.replace(config.RunConfig(), noise=NoiseModel(velocity_bias=BIAS))
+    est = runner.run(drive, backend, run, progress=False).estimate
+    err = np.linalg.norm(est.world_T_imu[:, :3, 3] - drive.gt_world_T_imu[:, :3, 3], axis=1).max()
+    assert err < 1e-3
+    if backend == "deadreckon":
+        plain = runner.run(drive, backend, config.RunConfig(), progress=False).estimate
+        assert np.linalg.norm(plain.world_T_imu[-1, :3, 3] - drive.gt_world_T_imu[-1, :3, 3]) > 0.1
