@@ -62,7 +62,7 @@ if d.gt_world_T_imu is not None:
     dr = DeadReckoning(d.initial_world_T_imu, noise)
     for fr in frames(d):
         dr.process(fr)
-    ate = lambda P: float(np.sqrt(np.mean(np.sum((P[:, :3, 3] - d.gt_world_T_imu[:, :3, 3]) ** 2, 1))))
+    ate = lambda P: float(np.sqrt(np.mean(np.sum((P[d.gt_frames, :3, 3] - d.gt_world_T_imu[:, :3, 3]) ** 2, 1))))
     a_dr = ate(dr.result().world_T_imu)
     out.update(ate_dr=round(a_dr, 4), ate_online=round(ate(est.world_T_imu), 4), ate_smoothed=round(ate(est.smoothed_world_T_imu), 4),
                ratio_online=round(ate(est.world_T_imu) / a_dr, 3), ratio_smoothed=round(ate(est.smoothed_world_T_imu) / a_dr, 3))

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from bench.config import toml_value
+from bench.config import ConfigError, toml_value
 from bench.files import staged_file
 from core.datasets import Dataset
 from core.estimation import NoiseModel
@@ -22,15 +22,13 @@ def settings(window: int | None = None, velocity_bias: bool = True) -> Calibrati
     try:
         return dataclasses.replace(CalibrationConfig(), **changes)
     except ValueError as exc:
-        from bench.config import ConfigError
-
         raise ConfigError(f"calibrate: {exc}") from None
 
 
 def fit(loaded: list[Dataset], noise: NoiseModel, config: CalibrationConfig, progress: bool | None = None) -> Calibration:
     """The fit with a progress bar (window solves) on a terminal."""
     show = sys.stderr.isatty() if progress is None else progress
-    with tqdm(total=window_count(loaded, config) * config.max_iterations, desc="calibrate", unit="window", disable=not show, leave=False) as bar:
+    with tqdm(total=window_count(loaded, noise, config) * config.max_iterations, desc="calibrate", unit="window", disable=not show, leave=False) as bar:
         return calibrate(loaded, noise, config, progress=bar.update)
 
 

@@ -190,7 +190,7 @@ def cmd_calibrate(args) -> int:
     cfg = config.from_args(args)
     if args.truth is not None:
         raise DatasetError("calibrate fits from the data alone: --truth is not used here")
-    loaded = [runner.load_selected(spec, args) for spec in args.data]
+    loaded = [runner.load_selected(spec, args, find_truth=False) for spec in args.data]
     result = calibrate.fit(loaded, cfg.noise, calibrate.settings(args.window, args.velocity_bias))
     calibrate.write_toml(args.out, result, [d.name for d in loaded])
     print(calibrate.describe(result))

@@ -132,20 +132,29 @@ def ekf_vs_smoother(ekf, smoother) -> Differences:
 
 
 def truth_metrics(dataset, est) -> dict:
-    """ATE (4-DoF and SE(3)), RPE, median rotation error and the pose NEES of an `Estimate` against a
-    `Dataset`'s ground truth, on the frames the truth covers."""
+    """ATE (4-DoF and SE(3)), RPE, and where the truth covers frame 0 (so that it shares the estimate's
+    world, the IMU at frame 0) the median rotation error, the mean pose NEES and the landmark error, of
+    an `Estimate` against a `Dataset`'s ground truth, on the frames the truth covers. Truth starting
+    later is compared with both sides anchored at its first frame."""
     ref, at = dataset.gt_world_T_imu, dataset.gt_frames
     poses = est.world_T_imu[at]
+    smoothed = None if est.smoothed_world_T_imu is None else est.smoothed_world_T_imu[at]
+    shared_world = at[0] == 0
+    if not shared_world:
+        ref = se3.inverse(ref[0]) @ ref
+        poses = se3.inverse(poses[0]) @ poses
+        smoothed = None if smoothed is None else se3.inverse(smoothed[0]) @ smoothed
     out = {
         "ate_m": ate(poses, ref, "4dof"),
         "ate_se3_m": ate(poses, ref, "se3"),
         "rpe_m": rpe(poses, ref, rpe_delta(ref)),
-        "rotation_error_deg_median": float(np.degrees(np.median(rotation_errors(poses[:, :3, :3], ref[:, :3, :3])))),
     }
-    if est.smoothed_world_T_imu is not None:
-        out["ate_smoothed_m"] = ate(est.smoothed_world_T_imu[at], ref, "4dof")
-    if est.pose_cov is not None and dataset.gt_kind == "ground truth" and at[0] == 0:
-        # Unaligned: the estimate and the truth share the world frame of the first pose.
+    if smoothed is not None:
+        out["ate_smoothed_m"] = ate(smoothed, ref, "4dof")
+    if not shared_world:
+        return out
+    out["rotation_error_deg_median"] = float(np.degrees(np.median(rotation_errors(poses[:, :3, :3], ref[:, :3, :3]))))
+    if est.pose_cov is not None and dataset.gt_kind == "ground truth":
         out["nees_mean"] = float(np.mean(pose_d2(poses, est.pose_cov[at], ref)))
     if dataset.gt_landmarks is not None and len(est.landmark_ids):
         err = np.linalg.norm(est.landmarks - dataset.gt_landmarks[est.landmark_ids], axis=1)

@@ -46,10 +46,11 @@ class RunResult:
     summary: dict = field(default_factory=dict)
 
 
-def load_selected(spec, args, feature_stride: int | None = None):
-    """A dataset with the selection flags of ``args`` applied."""
+def load_selected(spec, args, feature_stride: int | None = None, find_truth: bool = True):
+    """A dataset with the selection flags of ``args`` applied (and its truth, see `core.datasets.load`)."""
     return datasets.load(spec, feature_stride=args.feature_stride if feature_stride is None else feature_stride,
-                         max_frames=args.max_frames, frame_range=args.frame_range, truth=getattr(args, "truth", None))
+                         max_frames=args.max_frames, frame_range=args.frame_range, truth=getattr(args, "truth", None),
+                         find_truth=find_truth)
 
 
 def peak_rss_mb() -> float:

@@ -103,7 +103,7 @@ class Calibration:
             "velocity_bias": list(n.velocity_bias), "converged": self.converged, "iterations": self.iterations,
             "redundancy": self.redundancy, "identifiable": self.identifiable, "windows": self.windows,
             "windows_failed": self.windows_failed, "observations": self.observations,
-            "outlier_fraction": self.outlier_fraction,
+            "outlier_fraction": self.outlier_fraction, "history": self.history,
         }
 
 
@@ -120,14 +120,9 @@ class _Window:
     values: gtsam.Values | None = None  # the last solution (warm start)
 
 
-def window_count(datasets: list[Dataset], config: CalibrationConfig) -> int:
+def window_count(datasets: list[Dataset], noise: NoiseModel, config: CalibrationConfig) -> int:
     """How many window solves one iteration of :func:`calibrate` makes (for a progress bar)."""
-    return sum(len(_starts(ds.num_frames, config.window)) for ds in datasets)
-
-
-def _starts(T: int, length: int) -> list[int]:
-    """First frames of the windows: every ``length`` frames, the last window absorbing a short remainder."""
-    return list(range(0, max(T - length // 2, 1), length))
+    return sum(len(_windows(ds, noise, config.window)) for ds in datasets)
 
 
 def _windows(dataset: Dataset, noise: NoiseModel, length: int) -> list[_Window]:
@@ -135,7 +130,7 @@ def _windows(dataset: Dataset, noise: NoiseModel, length: int) -> list[_Window]:
     valid (disparity/depth gates), one per landmark and frame, landmarks seen at least twice."""
     out = []
     T = dataset.num_frames
-    starts = _starts(T, length)
+    starts = list(range(0, max(T - length // 2, 1), length))
     for i, a in enumerate(starts):
         b = starts[i + 1] if i + 1 < len(starts) else T
         rows = np.arange(dataset.observations.frame_ptr[a], dataset.observations.frame_ptr[b])
@@ -150,7 +145,8 @@ def _windows(dataset: Dataset, noise: NoiseModel, length: int) -> list[_Window]:
         ids, z, fr = ids[keep], z[keep], fr[keep]
         uniq, counts = np.unique(ids, return_counts=True)
         twice = np.isin(ids, uniq[counts >= 2])
-        out.append(_Window(dataset, a, b, fr[twice], ids[twice], z[twice]))
+        if np.any(twice):  # a window without stereo rows tells nothing: its poses follow the velocities
+            out.append(_Window(dataset, a, b, fr[twice], ids[twice], z[twice]))
     return out
 
 
@@ -224,7 +220,8 @@ def _studentised(w: _Window, noise: NoiseModel, cfg: CalibrationConfig):
     rb = r[6: 6 + 6 * nb].reshape(nb, 6)[:, _GTSAM_TO_OURS]
     hb = h[6: 6 + 6 * nb].reshape(nb, 6)[:, _GTSAM_TO_OURS]
     tau = np.diff(w.dataset.timestamps[w.start: w.stop])
-    # the unwhitened residual per second: r * sqrt(tau q) / tau (GTSAM's error is measured ⊟ predicted)
+    # the residual per second, -r sqrt(tau q) / tau: GTSAM's error is Local(measured, X1^-1 X2), the
+    # visual motion less the measured one, which a velocity bias b makes -tau b
     per_second = -rb * np.sqrt(np.asarray(noise.process_noise) / tau[:, None])
     return rb, hb, per_second, r[6 + 6 * nb:], h[6 + 6 * nb:]
 

@@ -159,8 +159,12 @@ def test_selection(small_drive):
     full_ids, full_px = small_drive.observations.frame(10)
     keep = full_ids % 3 == 0
     assert np.array_equal(ids, full_ids[keep]) and np.allclose(px, full_px[keep])
-    ranged = small_drive.select(frame_range=(20, 40))
-    assert np.allclose(ranged.gt_world_T_imu, small_drive.gt_world_T_imu[20:40])
+    ranged = small_drive.select(frame_range=(20, 40))  # the world: the IMU at the new first frame
+    world_T_new = small_drive.gt_world_T_imu[20]
+    np.testing.assert_allclose(world_T_new @ ranged.gt_world_T_imu, small_drive.gt_world_T_imu[20:40], atol=1e-12)
+    np.testing.assert_allclose(ranged.gt_landmarks @ world_T_new[:3, :3].T + world_T_new[:3, 3], small_drive.gt_landmarks,
+                               atol=1e-9)
+    assert np.array_equal(ranged.initial_world_T_imu, np.eye(4))
     with pytest.raises(DatasetError):
         small_drive.select(feature_stride=0)
 

@@ -43,7 +43,7 @@ def time_gap(ds):
     new_index[keep] = np.arange(keep.size)
     gapped = Observations.from_triplets(keep.size, new_index[frames[rows]], obs.landmark_ids[rows], obs.pixels[rows])
     return replace(ds, timestamps=ds.timestamps[keep], velocities=ds.velocities[keep], observations=gapped,
-                   gt_world_T_imu=ds.gt_world_T_imu[keep])
+                   gt_world_T_imu=ds.gt_world_T_imu[keep], gt_frames=np.arange(keep.size))
 
 
 def bad_disparity(ds):

@@ -10,6 +10,7 @@ from conftest import real_file
 from core import se3
 from core.datasets import DatasetError, load, synthetic
 from core.datasets.truth import attach
+from core.estimation import Estimate
 
 
 def kitti_lines(dataset, poses) -> str:
@@ -47,11 +48,42 @@ def test_truth_beside_the_file_is_picked_up_and_scores_the_covered_frames(tmp_pa
     ds = load(data)
     assert ds.gt_frames.size == 90 and "drive_gt_poses.txt" in ds.truth
     assert np.array_equal(ds.initial_world_T_imu, np.eye(4))  # the truth does not start the estimators
-    est = type("E", (), {"world_T_imu": small_drive.gt_world_T_imu, "smoothed_world_T_imu": None, "pose_cov": None,
-                         "landmark_ids": np.zeros(0, int)})()
-    assert metrics.truth_metrics(ds, est)["ate_m"] < 1e-8
+    assert metrics.truth_metrics(ds, perfect(small_drive))["ate_m"] < 1e-8
     sub = load(data, frame_range=(80, 120))
     assert np.array_equal(sub.gt_frames, np.arange(10)) and "10 of 40 frames" in sub.truth
+
+
+def perfect(drive, error_at_1: float = 0.0):
+    """An `Estimate` that is the truth (covariance 1e-4 I) but for an x error at frame 1."""
+    poses = drive.gt_world_T_imu.copy()
+    poses[1, 0, 3] += error_at_1
+    return Estimate(world_T_imu=poses, landmark_ids=np.zeros(0, int), landmarks=np.zeros((0, 3)),
+                    pose_cov=np.tile(1e-4 * np.eye(6), (len(poses), 1, 1)))
+
+
+def test_truth_metrics_use_the_frames_the_truth_covers(tmp_path, small_drive):
+    """A sparse truth that does not start at frame 0 and lives in another world frame: the estimate
+    that is the truth scores zero ATE wherever the truth does not see its one error (frame 1), and
+    the world-dependent scores (NEES, rotation error) are left out."""
+    G = se3.exp(np.array([5.0, -2.0, 1.0, 0.1, -0.2, 0.3]))
+    covered = np.arange(2, small_drive.num_frames, 3)
+    path = tmp_path / "sparse.tum"
+    files.write_tum(path, small_drive.timestamps[covered], G @ small_drive.gt_world_T_imu[covered])
+    scores = metrics.truth_metrics(attach(small_drive, path), perfect(small_drive, 0.1))
+    assert scores["ate_m"] < 1e-7 and scores["ate_se3_m"] < 1e-7 and "nees_mean" not in scores
+    every = metrics.truth_metrics(small_drive, perfect(small_drive, 0.1))  # frame 1 counted: the error shows
+    assert every["ate_se3_m"] > 0.1 / np.sqrt(small_drive.num_frames) / 2 and every["nees_mean"] > 0
+
+
+def test_a_frame_range_scores_in_the_world_of_its_first_frame(noise_free_drive):
+    """Dead reckoning of exact velocities from frame 30 on starts at the identity and is the truth:
+    unaligned, its poses and the re-expressed truth agree (NEES, rotation error ~0)."""
+    from bench import config, runner
+
+    ranged = noise_free_drive.select(frame_range=(30, 90))
+    est = runner.run(ranged, "deadreckon", config.RunConfig(), progress=False).estimate
+    scores = metrics.truth_metrics(ranged, est)
+    assert scores["ate_m"] < 1e-6 and scores["nees_mean"] < 1e-6 and scores["rotation_error_deg_median"] < 1e-4
 
 
 BAD = {

@@ -45,11 +45,12 @@ def detect_layout(keys: frozenset[str], name: str):
 
 
 def load(spec: str | Path, feature_stride: int = 1, max_frames: int | None = None,
-         frame_range: tuple[int, int] | None = None, truth: str | Path | None = None) -> Dataset:
+         frame_range: tuple[int, int] | None = None, truth: str | Path | None = None, find_truth: bool = True) -> Dataset:
     """Load a built-in dataset by name or a file of any supported layout, then select frames/features.
 
     Ground truth: the pose file ``truth`` (KITTI or TUM, :mod:`core.datasets.truth`) if given, else
-    ``<stem>_gt_poses.txt`` beside a data file if it exists, else whatever the file itself carries.
+    ``<stem>_gt_poses.txt`` beside a data file if it exists (and ``find_truth``), else whatever the
+    file itself carries.
     """
     spec_str = str(spec)
     if spec_str in BUILTINS:
@@ -68,7 +69,8 @@ def load(spec: str | Path, feature_stride: int = 1, max_frames: int | None = Non
             dataset = detect_layout(source.keys, path.name).load(source)
         finally:
             source.close()
-        truth = truth if truth is not None else truth_files.beside(path)
+        if truth is None and find_truth:
+            truth = truth_files.beside(path)
     if truth is not None:
         dataset = truth_files.attach(dataset, Path(truth))
     if feature_stride != 1 or max_frames is not None or frame_range is not None:

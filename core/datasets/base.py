@@ -125,17 +125,27 @@ class Dataset:
         rows = rows[obs.landmark_ids[rows] % feature_stride == 0]
         frames = obs.frames_of_rows()[rows] - start
         kept = Observations.from_triplets(stop - start, frames, obs.landmark_ids[rows], obs.pixels[rows])
-        truth = {}
-        if self.gt_world_T_imu is not None:
-            inside = (self.gt_frames >= start) & (self.gt_frames < stop)
-            if inside.any():
-                truth = dict(gt_world_T_imu=self.gt_world_T_imu[inside], gt_frames=self.gt_frames[inside] - start)
-            else:
-                truth = dict(gt_world_T_imu=None, gt_frames=None, gt_kind=None, gt_source=None)
-        # A later first frame starts the world at its IMU pose (the file's start pose is frame 0's).
-        start_pose = self.start_world_T_imu if start == 0 else None
         return replace(self, timestamps=self.timestamps[start:stop], velocities=self.velocities[start:stop],
-                       observations=kept, start_world_T_imu=start_pose, **truth)
+                       observations=kept, **self._truth_from(start, stop))
+
+    def _truth_from(self, start: int, stop: int) -> dict:
+        """The truth fields of frames ``[start, stop)``. A later first frame starts the world at its IMU
+        pose, so truth covering that frame is re-expressed in it (``gt_start^-1 gt``, landmarks too)."""
+        if self.gt_world_T_imu is None:
+            return {}
+        inside = (self.gt_frames >= start) & (self.gt_frames < stop)
+        if not inside.any():
+            return dict(gt_world_T_imu=None, gt_frames=None, gt_kind=None, gt_source=None, gt_landmarks=None,
+                        start_world_T_imu=None)
+        poses, frames, landmarks = self.gt_world_T_imu[inside], self.gt_frames[inside] - start, self.gt_landmarks
+        if start == 0:
+            return dict(gt_world_T_imu=poses, gt_frames=frames)
+        if frames[0] == 0:
+            new_T_old = np.linalg.inv(poses[0])
+            poses = new_T_old @ poses
+            if landmarks is not None:
+                landmarks = landmarks @ new_T_old[:3, :3].T + new_T_old[:3, 3]
+        return dict(gt_world_T_imu=poses, gt_frames=frames, gt_landmarks=landmarks, start_world_T_imu=None)
 
 
 def require_shape(name: str, array: np.ndarray, shape: tuple) -> np.ndarray:
