@@ -29,8 +29,9 @@ log = logging.getLogger("vislam")
 
 BACKENDS = {
     "deadreckon": lambda ds, cfg: DeadReckoning(ds.initial_world_T_imu, cfg.noise),
-    "ekf": lambda ds, cfg: EKF(ds.camera, ds.initial_world_T_imu, cfg.noise, cfg.ekf),  # cfg.ekf.mode picks the mode
-    "isam2": lambda ds, cfg: ISAM2Smoother(ds.camera, ds.initial_world_T_imu, cfg.noise, cfg.isam2),
+    # cfg.ekf.mode picks the mode; a dataset knows each landmark's last sighting (no re-initialisations)
+    "ekf": lambda ds, cfg: EKF(ds.camera, ds.initial_world_T_imu, cfg.noise, cfg.ekf, ds.last_sightings()),
+    "isam2": lambda ds, cfg: ISAM2Smoother(ds.camera, ds.initial_world_T_imu, cfg.noise, cfg.isam2, ds.last_sightings()),
     "batch": lambda ds, cfg: BatchSmoother(ds.camera, ds.initial_world_T_imu, cfg.noise, cfg.isam2),
 }
 

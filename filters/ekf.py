@@ -7,12 +7,14 @@ once, ``z = M pi(cam_T_imu T^-1 m)`` (:mod:`filters.ekf_update`); the pose is co
 ``mu <- mu exp((K r)_pose^)``, the landmarks additively (with the invariant error, below, the whole state
 is corrected on the left instead).
 
-Cost is bounded by the landmarks in view: landmarks not seen for ``retire_after`` frames are
-marginalised by dropping their rows and columns, which is exact for a Gaussian. As long as a retired
-landmark is never observed again, the trajectory and the active landmarks are therefore identical to
-those of the joint EKF that keeps every landmark; a retired landmark keeps its estimate at retirement
-(the joint EKF would still move it through its correlation with the pose). A retired id that is seen
-again is re-initialised as a new landmark and counted.
+Cost is bounded by the landmarks in view: a landmark is marginalised by dropping its rows and
+columns, which is exact for a Gaussian, right after its last sighting when the dataset says which
+that is (``last_sightings``; the bench runner passes it), else after ``retire_after`` frames without
+an accepted sighting. As long as a retired landmark is never observed again, the trajectory and the
+active landmarks are therefore identical to those of the joint EKF that keeps every landmark; a
+retired landmark keeps its estimate at retirement (the joint EKF would still move it through its
+correlation with the pose). Under ``retire_after`` a retired id that is seen again is re-initialised
+as a new landmark and counted.
 
 First-estimates Jacobians (``EKFConfig(linearisation="fej")``, SLAM only; Huang, Mourikis & Roumeliotis,
 "Observability-based rules for designing consistent EKF SLAM estimators", IJRR 2010). A global transform ``T -> G T``,
@@ -77,8 +79,9 @@ class EKFConfig:
     - ``landmark_init_var``: m^2 per axis, used by ``"constant"`` only.
     - ``chi2_probability``: per-observation Mahalanobis gate ``d2 <= chi2_4^-1(p)`` with the
       observation's own 4x4 innovation covariance; ``None`` disables it.
-    - ``retire_after``: frames without a sighting after which a landmark is marginalised (its rows and
-      columns dropped, last mean and covariance kept in the map); ``None`` keeps every landmark.
+    - ``retire_after``: frames without an accepted sighting after which a landmark is marginalised (its
+      rows and columns dropped, last mean and covariance kept in the map) when the filter is not told
+      each landmark's last sighting; ``None`` keeps every landmark.
     - ``min_predicted_depth``: m; an observation whose landmark is predicted at a smaller depth in the
       left camera (behind it, or so close that the Jacobian blows up) is never used (``behind_camera``).
     - ``joseph``: Joseph-form covariance update instead of ``P - K S K^T`` (both symmetrised).
@@ -131,8 +134,14 @@ class EKF:
     """
 
     def __init__(self, camera: StereoCamera, world_T_imu0: np.ndarray, noise: NoiseModel = NoiseModel(),
-                 config: EKFConfig = EKFConfig()):
+                 config: EKFConfig = EKFConfig(), last_sightings: np.ndarray | None = None):
+        """``last_sightings``: by landmark id, the last frame with a row of it, as a file dataset knows
+        (`Observations.last_sightings`). With it a landmark is marginalised right after its last
+        sighting, so one seen again after a gap stays one variable (as in the smoother) and the
+        filter equals the joint EKF that keeps every landmark; ``retire_after`` is for streams
+        whose future is unknown."""
         self.camera, self.noise, self.config = camera, noise, config
+        self._last_sightings = None if last_sightings is None else np.asarray(last_sightings, dtype=np.int64)
         self._pixel_var = float(noise.pixel_sigma) ** 2
         self._gate = config.chi2_gate
         self._initialisation = DelayedInitialisation(camera, noise.init_max_depth)
@@ -192,9 +201,9 @@ class EKF:
         self.stats["duplicate_observations"] += int(np.count_nonzero(repeat))
         status = self._status[ids]
         active = status == _ACTIVE
-        self._last_seen[ids[active]] = k
         use = active & ok
-        nis, dof = self._update(ids[use], z[use]) if use.any() else (0.0, 0)
+        nis, dof, used = self._update(ids[use], z[use]) if use.any() else (0.0, 0, ids[:0])
+        self._last_seen[used] = k  # accepted sightings only, as the smoother counts them
         new = ok & ~active
         if new.any():
             waiting = np.flatnonzero(new)[~self._initialisation.ready(ids[new], z[new])]
@@ -202,17 +211,20 @@ class EKF:
             self.stats["sightings_before_initialisation"] += len(waiting)
         if new.any():
             self._initialise(k, ids[new], z[new], status[new] == _RETIRED)
-        if self.config.retire_after is not None:
-            self._retire(k - self.config.retire_after)
+        if self._last_sightings is not None:
+            self._retire(self._active[self._last_sightings[self._active] <= k])
+        elif self.config.retire_after is not None:
+            self._retire(self._active[self._last_seen[self._active] <= k - self.config.retire_after])
         return nis, dof
 
-    def _update(self, ids: np.ndarray, z: np.ndarray) -> tuple[float, int]:
+    def _update(self, ids: np.ndarray, z: np.ndarray) -> tuple[float, int, np.ndarray]:
+        """The update with the sightings of landmarks in the state: NIS, its dof and the ids used."""
         depth = self.camera.world_to_camera(self.mu, self._mean[ids])[:, 2]
         front = depth > self.config.min_predicted_depth
         self.stats["behind_camera"] += int(np.count_nonzero(~front))
         ids, z = ids[front], z[front]
         if not len(ids):
-            return 0.0, 0
+            return 0.0, 0, ids
         m = self._mean[ids]
         if self._invariant:
             z_hat, H_pose, H_landmark = invariant.jacobians(self.camera, self.mu, m)
@@ -223,19 +235,24 @@ class EKF:
         r = z - z_hat
         try:
             if self.config.mode == "slam":
-                return self._joint_update(ids, r, H_pose, H_landmark)
-            return self._mapping_update(ids, r, H_landmark)
+                nis, keep = self._joint_update(ids, r, H_pose, H_landmark)
+            else:
+                nis, keep = self._mapping_update(ids, r, H_landmark)
         except np.linalg.LinAlgError:
             self.stats["numerical_failures"] += 1  # the frame's update is skipped; the state is untouched
-            return 0.0, 0
+            return 0.0, 0, ids[:0]
+        used = int(np.count_nonzero(keep))
+        self.stats["observations_used"] += used
+        self.stats["gated_chi2"] += len(keep) - used
+        return nis, 4 * used, ids[keep]
 
-    def _joint_update(self, ids, r, H_pose, H_landmark) -> tuple[float, int]:
+    def _joint_update(self, ids, r, H_pose, H_landmark) -> tuple[float, np.ndarray]:
+        """The joint update with the rows that pass the gate; its NIS and those rows."""
         rows = upd.landmark_rows(self._slot[ids])
         S = upd.observation_covariances(self.P, H_pose, H_landmark, rows, self._pixel_var)
         keep = upd.mahalanobis(S, r) <= self._gate
         if not keep.any():
-            self.stats["gated_chi2"] += len(ids)
-            return 0.0, 0
+            return 0.0, keep
         dx, P, nis = upd.joint_update(self.P, H_pose[keep], H_landmark[keep], rows[keep], r[keep],
                                       self._pixel_var, self.config.joseph)
         if not (np.all(np.isfinite(dx)) and np.all(np.isfinite(P))):
@@ -248,22 +265,16 @@ class EKF:
         if self._fej:  # into the tangent at the new mean, nullspace-preserving (module docstring)
             upd.transform_pose(P, se3.adjoint(se3.exp(-dx[:6])))
         self.P = P
-        return self._count_used(keep, nis)
+        return nis, keep
 
-    def _mapping_update(self, ids, r, H_landmark) -> tuple[float, int]:
+    def _mapping_update(self, ids, r, H_landmark) -> tuple[float, np.ndarray]:
         dm, P, d2 = upd.independent_updates(self._cov[ids], H_landmark, r, self._pixel_var, self.config.joseph)
         if not (np.all(np.isfinite(dm)) and np.all(np.isfinite(P))):
             raise np.linalg.LinAlgError("non-finite EKF update")
         keep = d2 <= self._gate
         self._mean[ids[keep]] += dm[keep]
         self._cov[ids[keep]] = P[keep]
-        return self._count_used(keep, float(d2[keep].sum()))
-
-    def _count_used(self, keep: np.ndarray, nis: float) -> tuple[float, int]:
-        used = int(np.count_nonzero(keep))
-        self.stats["observations_used"] += used
-        self.stats["gated_chi2"] += len(keep) - used
-        return nis, 4 * used
+        return float(d2[keep].sum()), keep
 
     def _initialise(self, k: int, ids: np.ndarray, z: np.ndarray, again: np.ndarray) -> None:
         """Stereo triangulation from the current (updated) pose; see `EKFConfig.landmark_init`."""
@@ -286,11 +297,11 @@ class EKF:
         self.stats["landmarks_reinitialised"] += int(np.count_nonzero(again))
         self.stats["landmarks_initialised"] += int(np.count_nonzero(~again))
 
-    def _retire(self, last_frame: int) -> None:
-        """Marginalise the landmarks last seen at or before ``last_frame``: drop their rows and columns."""
-        old = self._last_seen[self._active] <= last_frame
-        if not old.any():
+    def _retire(self, gone: np.ndarray) -> None:
+        """Marginalise the active landmarks ``gone``: drop their rows and columns."""
+        if not len(gone):
             return
+        old = np.isin(self._active, gone)
         gone, kept = self._active[old], self._active[~old]
         if self.config.mode == "slam":
             self._cov[gone] = self._landmark_blocks(gone)

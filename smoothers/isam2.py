@@ -19,8 +19,8 @@ frame's new stereo factors), rebuilds a fresh ISAM2 from the accumulated factors
 estimate, and counts everything in ``Estimate.stats``.
 
 Bounded memory (``ISAM2Config.fixed_lag``): every ``marginalize_every`` frames, poses older than the
-lag and the landmarks last seen before it are marginalised exactly (at the current linearisation
-point) into ``LinearContainerFactor``s on the remaining variables, and iSAM2 is rebuilt over the
+lag and the landmarks last seen before it (given ``last_sightings``, only those never seen again) are
+marginalised exactly (at the current linearisation point) into ``LinearContainerFactor``s on the remaining variables, and iSAM2 is rebuilt over the
 window. Their last estimates are kept for the smoothed outputs.
 """
 
@@ -279,8 +279,12 @@ class ISAM2Smoother(_GraphFrontEnd):
     """
 
     def __init__(self, camera: StereoCamera, world_T_imu0: np.ndarray, noise: NoiseModel = NoiseModel(),
-                 config: ISAM2Config = ISAM2Config()):
+                 config: ISAM2Config = ISAM2Config(), last_sightings: np.ndarray | None = None):
+        """``last_sightings`` (by landmark id, the last frame with a row of it, as a file dataset knows):
+        with a fixed lag, a landmark is marginalised only after its last sighting, so no later
+        sighting is ignored."""
         super().__init__(camera, world_T_imu0, noise, config)
+        self._last_sightings = None if last_sightings is None else np.asarray(last_sightings, dtype=np.int64)
         self._params = config.isam2_params()
         self.isam = gtsam.ISAM2(self._params)
         # The ledger of live factors: position -> (factor, landmark id or -1); slots in the ISAM2 object.
@@ -479,7 +483,8 @@ class ISAM2Smoother(_GraphFrontEnd):
             return
         self._snapshot(None)
         old_poses = range(self._first_live_pose, cut)
-        old_lms = [lid for lid, last in self._landmarks.items() if last < cut]
+        old_lms = [lid for lid, last in self._landmarks.items()
+                   if last < cut and (self._last_sightings is None or self._last_sightings[lid] <= k)]
         drop = {X(j) for j in old_poses} | {L(lid) for lid in old_lms}
         marg_graph, keep = gtsam.NonlinearFactorGraph(), []
         for f, lid in zip(self._factors, self._factor_lm):

@@ -227,6 +227,32 @@ def test_marginalised_filter_equals_dense_joint_ekf(small_drive):
     assert np.abs(ekf.landmarks[np.searchsorted(ekf.landmark_ids, final)] - ref_m).max() < 1e-9
 
 
+def test_landmarks_seen_again_stay_one_variable_and_equal_the_dense_joint_ekf(small_drive):
+    """With the dataset's last sightings, a landmark seen again after a gap is never re-initialised
+    (as in the smoother); marginalising each one after its last sighting is exact, so the filter is
+    the joint EKF that keeps every landmark, at the cost of the landmarks between first and last sighting."""
+    data = small_drive
+    retired = run(data, retire_after=3)
+    assert retired.stats["landmarks_reinitialised"] > 10  # the drive has landmarks seen again after gaps
+    config = EKFConfig()
+    ekf = EKF(data.camera, data.initial_world_T_imu, NoiseModel(), config, data.last_sightings())
+    reference = DenseJointEKF(data.camera, data.initial_world_T_imu, NoiseModel(), config)
+    for frame in frames(data):
+        ekf.process(frame)
+        reference.process(frame)
+    est = ekf.result()
+    assert est.stats["landmarks_reinitialised"] == 0 and est.stats["landmarks_retired"] > 50
+    assert np.abs(est.world_T_imu - np.array(reference.poses)).max() < 1e-9
+    last, first = data.last_sightings(), np.full(data.num_landmarks, data.num_frames)
+    open_ids = est.landmark_ids[last[est.landmark_ids] == data.num_frames - 1]  # a retired one keeps its last mean
+    np.testing.assert_allclose(est.landmarks[np.searchsorted(est.landmark_ids, open_ids)],
+                               reference.m[[reference.slot[i] for i in open_ids]], atol=1e-8)
+    ids = data.observations.landmark_ids
+    np.minimum.at(first, ids, data.observations.frames_of_rows())
+    open_at = [np.count_nonzero((first <= k) & (last > k)) for k in range(data.num_frames)]
+    assert np.all(est.per_frame["state_dim"] <= 6 + 3 * np.array(open_at))
+
+
 @pytest.fixture(scope="module")
 def rigid_noise_free_drive():
     """The noise-free drive with the KITTI extrinsic's rotation made orthonormal (as given it is off by

@@ -94,8 +94,11 @@ def test_backends_run_to_the_end_with_bounded_error(fault):
         assert err < bound, f"{fault}: {backend} ATE {err:.3f} m exceeds {bound:.3f} m"
         if fault == "zero/negative disparity":
             assert est.stats["gated_disparity_depth"] >= injected, backend
-        if fault == "landmark id reappears" and backend.startswith("ekf"):
-            assert est.stats["landmarks_reinitialised"] >= injected
+        if fault == "landmark id reappears":
+            # one id is one variable in both backends (the dataset knows its last sighting): the
+            # impostor's sightings meet the old landmark's estimate and the outlier gates reject them
+            assert est.stats.get("landmarks_reinitialised", 0) == 0
+            assert est.stats.get("gated_chi2", 0) + est.stats.get("gated_reprojection", 0) >= injected, backend
     if fault == "very long tracks (slow drive)":
         obs = ds.observations
         lengths = np.bincount(obs.landmark_ids)

@@ -46,6 +46,12 @@ class Observations:
     def frames_of_rows(self) -> np.ndarray:
         return np.repeat(np.arange(self.frame_ptr.size - 1), np.diff(self.frame_ptr))
 
+    def last_sightings(self, num_landmarks: int) -> np.ndarray:
+        """By landmark id (num_landmarks,): the last frame with a row of it, -1 if none."""
+        last = np.full(max(int(num_landmarks), int(self.landmark_ids.max(initial=-1)) + 1), -1, dtype=np.int64)
+        np.maximum.at(last, self.landmark_ids, self.frames_of_rows())
+        return last
+
 
 @dataclass(frozen=True)
 class Dataset:
@@ -86,6 +92,10 @@ class Dataset:
     def initial_world_T_imu(self) -> np.ndarray:
         """The first pose: the file's own where it gives one, else the identity (world = first IMU pose)."""
         return np.eye(4) if self.start_world_T_imu is None else self.start_world_T_imu.copy()
+
+    def last_sightings(self) -> np.ndarray:
+        """By landmark id: the last frame with an observation of it (-1 if none)."""
+        return self.observations.last_sightings(self.num_landmarks)
 
     @property
     def truth(self) -> str | None:
