@@ -29,21 +29,30 @@ from core.datasets import Dataset  # noqa: E402
 # The built-in default, with a feature stride each: kitti00-vo keeps ~1,300 landmarks in view, where
 # the EKF's joint covariance costs ~1 s per frame (113 s in all); every 3rd id keeps it to seconds.
 DEFAULT_DATA = {"synthetic": 1, "kitti00-vo": 3}
-BENCH_BACKENDS = ("deadreckon", "ekf", "isam2")
 D2_DOF = 6
+
+
+def bench_runs(cfg: config_mod.RunConfig) -> dict[str, tuple[str, config_mod.RunConfig]]:
+    """Label -> (backend, config) of a bench: dead reckoning, the EKF as configured (the one compared with
+    iSAM2), iSAM2, and beside them the EKF of the other linearisation of the standard/invariant pair."""
+    cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, mode="slam"))
+    other = "standard" if cfg.ekf.linearisation == "invariant" else "invariant"
+    return {"deadreckon": ("deadreckon", cfg), "ekf": ("ekf", cfg),
+            f"ekf_{other}": ("ekf", dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, linearisation=other))),
+            "isam2": ("isam2", cfg)}
 
 
 def run_all(loaded: dict[str, Dataset], configs: dict[str, config_mod.RunConfig], jobs: int) -> dict[str, dict[str, runner.RunResult]]:
     """Each (dataset, backend) in its own spawned process, ``jobs`` at a time, with that dataset's
     config (the EKF in SLAM mode)."""
     ctx = multiprocessing.get_context("spawn")
-    configs = {s: dataclasses.replace(c, ekf=dataclasses.replace(c.ekf, mode="slam")) for s, c in configs.items()}
-    results: dict[str, dict[str, runner.RunResult]] = {s: {} for s in loaded}
+    results: dict[str, dict[str, runner.RunResult]] = {s: dict.fromkeys(bench_runs(configs[s])) for s in loaded}
     with futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, max_tasks_per_child=1) as pool:
-        todo = {pool.submit(runner.run, ds, b, configs[s]): (s, b) for s, ds in loaded.items() for b in BENCH_BACKENDS}
+        todo = {pool.submit(runner.run, ds, backend, run_cfg, label=label): (s, label)
+                for s, ds in loaded.items() for label, (backend, run_cfg) in bench_runs(configs[s]).items()}
         for fut in futures.as_completed(todo):
-            spec, backend = todo[fut]
-            results[spec][backend] = fut.result()
+            spec, label = todo[fut]
+            results[spec][label] = fut.result()
     return results
 
 
@@ -79,6 +88,9 @@ def backend_metrics(dataset: Dataset, result: runner.RunResult) -> dict:
         "frame_failures": result.frame_failures,
         "stats": est.stats,
     }
+    if "nis" in est.per_frame and est.per_frame["nis_dof"].sum():
+        # NIS per degree of freedom over the drive: 1 for a filter whose innovations match its covariance
+        out["nis_per_dof"] = float(est.per_frame["nis"].sum() / est.per_frame["nis_dof"].sum())
     if dataset.gt_world_T_imu is not None:
         out.update(metrics.truth_metrics(dataset, est))
     return out
@@ -138,7 +150,7 @@ def dataset_metrics(dataset: Dataset, results: dict[str, runner.RunResult]) -> t
     return {
         "frames": stats["frames"], "landmarks": stats["landmarks"], "observations": stats["observations"],
         "duration_s": stats["duration_s"], "release": stats["release"], "ground_truth": dataset.truth,
-        "backends": {b: backend_metrics(dataset, results[b]) for b in BENCH_BACKENDS},
+        "backends": {b: backend_metrics(dataset, r) for b, r in results.items()},
         "comparison": comp,
     }, series
 

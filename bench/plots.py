@@ -7,7 +7,7 @@ import numpy as np
 from bench import metrics
 from core import se3
 
-COLOURS = {"ground truth": "black", "reference": "black", "deadreckon": "tab:gray", "ekf": "tab:blue",
+COLOURS = {"ground truth": "black", "reference": "black", "deadreckon": "tab:gray", "ekf": "tab:blue", "ekf_invariant": "tab:cyan", "ekf_standard": "tab:cyan",
            "isam2": "tab:orange", "isam2 smoothed": "tab:red"}
 
 

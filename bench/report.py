@@ -26,8 +26,8 @@ def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:
         overview.append([name, d["release"], _f(d["frames"]), _f(d["landmarks"]), _f(d["observations"]),
                          _f(d["duration_s"]), d["ground_truth"] or "none", _f(d.get("feature_stride", 1))])
         for b, m in d["backends"].items():
-            backends.append([name, b, _f(m["ate_m"]), _f(m["ate_se3_m"]), _f(m["rpe_m"]), _f(m.get("nees_mean")),
-                             _f(m["runtime_s"]), _f(m["frame_ms"]["median"]), _f(m["frame_ms"]["p95"]),
+            backends.append([name, b, _f(m["ate_m"]), _f(m["ate_se3_m"]), _f(m.get("ate_smoothed_m")), _f(m["rpe_m"]),
+                             _f(m.get("nees_mean")), _f(m.get("nis_per_dof")), _f(m["runtime_s"]), _f(m["frame_ms"]["median"]), _f(m["frame_ms"]["p95"]),
                              _f(m["frame_ms"]["max"]), _f(m["real_time_factor"]), _f(m["peak_rss_mb"], 4),
                              _f(m["landmarks"])])
         c = d["comparison"]
@@ -36,7 +36,8 @@ def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:
     tabs = [
         ("Datasets", ["dataset", "release", "frames", "landmarks", "observations", "duration [s]", "truth",
                       "feature stride"], overview),
-        ("Backends", ["dataset", "backend", "ATE 4-DoF [m]", "ATE SE(3) [m]", "RPE [m]", "NEES", "runtime [s]",
+        ("Backends", ["dataset", "backend", "ATE 4-DoF [m]", "ATE SE(3) [m]", "ATE smoothed [m]", "RPE [m]", "NEES",
+                      "NIS/dof", "runtime [s]",
                       "median [ms]", "p95 [ms]", "max [ms]", "real-time ×", "peak RSS [MB]", "landmarks"], backends),
         ("EKF vs iSAM2 (online)", ["dataset", "traj RMSE [m]", "traj max [m]", "pose d² median", "pose d² p95",
                                    "landmark median [m]", "landmarks d²≤9", "common landmarks"], comp),
@@ -55,8 +56,12 @@ def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:
 
 
 NOTES = [
-    "ATE: translation RMSE after position+yaw (4-DoF) or SE(3) alignment; RPE: translation RMSE over "
+    "ATE: translation RMSE after position+yaw (4-DoF) or SE(3) alignment, of each pose right after its own "
+    "frame (online); 'ATE smoothed' is iSAM2's final trajectory (4-DoF). RPE: translation RMSE over "
     "segments of a tenth of the path. Against a *reference* (kitti00-vo's VO poses) they measure agreement, not accuracy.",
+    "ekf is the EKF as configured (compared with iSAM2 below); ekf_invariant (or ekf_standard) the other "
+    "linearisation beside it. NEES: mean pose d² against the truth (6 expected); NIS/dof: the EKF's innovations "
+    "against their covariance over the drive (1 expected).",
     "EKF vs iSAM2: d² = e^T P_ekf^-1 e per pose, e = log(T_isam2^-1 T_ekf), with iSAM2's online estimate "
     "(each pose right after its own frame); χ²(6) has median 5.35 and 95th percentile 12.59. "
     "Landmarks: d² with the EKF's 3×3 covariance; d² ≤ 9 is expected for 97.1% under χ²(3).",
@@ -116,7 +121,7 @@ def write(folder: Path, summary: dict, figures: dict[str, list[tuple[str, str]]]
 
 def console_table(summary: dict) -> str:
     _, header, rows = next(t for t in tables(summary) if t[0] == "Backends")
-    keep = [0, 1, 2, 6, 7, 11]
+    keep = [header.index(h) for h in ("dataset", "backend", "ATE 4-DoF [m]", "runtime [s]", "median [ms]", "peak RSS [MB]")]
     widths = [max(len(header[i]), *(len(r[i]) for r in rows)) for i in keep]
     fmt = "  ".join(f"{{:{w}}}" for w in widths)
     return "\n".join([fmt.format(*(header[i] for i in keep))] + [fmt.format(*(r[i] for i in keep)) for r in rows])

@@ -9,7 +9,7 @@ import logging
 import resource
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -44,7 +44,7 @@ class RunResult:
     runtime_s: float
     peak_rss_mb: float
     frame_failures: int = 0
-    summary: dict = field(default_factory=dict)
+    label: str = ""  # names the run's files; the backend unless a bench runs one backend twice
 
 
 def load_selected(spec, args, feature_stride: int | None = None, find_truth: bool = True):
@@ -60,8 +60,9 @@ def peak_rss_mb() -> float:
 
 
 def run(dataset: Dataset, backend: str, config: RunConfig, progress: bool | None = None,
-        marginal_ids: np.ndarray | None = None) -> RunResult:
-    """Feed every frame to a fresh estimator, timing each ``process`` call with ``perf_counter``."""
+        marginal_ids: np.ndarray | None = None, label: str | None = None) -> RunResult:
+    """Feed every frame to a fresh estimator, timing each ``process`` call with ``perf_counter``.
+    ``label`` names the run's files (default: the backend)."""
     estimator = BACKENDS[backend](dataset, config)
     show = sys.stderr.isatty() if progress is None else progress
     seconds = np.zeros(dataset.num_frames)
@@ -84,7 +85,7 @@ def run(dataset: Dataset, backend: str, config: RunConfig, progress: bool | None
         estimate = estimator.result()
     runtime = time.perf_counter() - start
     warn_if_gated(dataset.name, backend, estimate.stats)
-    return RunResult(backend, estimate, seconds, runtime, peak_rss_mb(), failures)
+    return RunResult(backend, estimate, seconds, runtime, peak_rss_mb(), failures, label=label or backend)
 
 
 GATED_WARNING = 0.2  # fraction of observations rejected by an outlier gate that suggests a wrong noise model
@@ -123,7 +124,7 @@ def run_summary(dataset: Dataset, result: RunResult, config: RunConfig) -> dict:
 
 def write_files(folder: Path, dataset: Dataset, result: RunResult, config: RunConfig) -> None:
     """``<backend>_trajectory.tum``, ``<backend>_landmarks.csv``, ``<backend>_run.json`` (+ covariances) in ``folder``."""
-    name, est = result.backend, result.estimate
+    name, est = result.label or result.backend, result.estimate
     folder.mkdir(parents=True, exist_ok=True)
     files.write_tum(folder / f"{name}_trajectory.tum", dataset.timestamps, est.world_T_imu)
     if est.smoothed_world_T_imu is not None:

@@ -25,7 +25,8 @@ def test_metrics_json_has_the_contract_keys(bench_dir):
     summary = json.loads((bench_dir / "metrics.json").read_text())
     d = summary["datasets"]["synthetic-small"]
     assert d["frames"] == 80 and d["landmarks"] > 0 and d["observations"] > 0 and d["duration_s"] > 0
-    assert set(d["backends"]) == {"deadreckon", "ekf", "isam2"}
+    assert set(d["backends"]) == {"deadreckon", "ekf", "ekf_invariant", "isam2"}
+    assert d["backends"]["ekf"]["nis_per_dof"] > 0 and d["backends"]["isam2"]["ate_smoothed_m"] is not None
     for m in d["backends"].values():
         assert KEYS_BACKEND <= set(m) and {"median", "p95", "max"} == set(m["frame_ms"])
         assert m["ate_m"] is not None and m["peak_rss_mb"] > 0
@@ -47,7 +48,7 @@ def test_metrics_are_what_the_written_files_give(bench_dir):
     summary = json.loads((bench_dir / "metrics.json").read_text())["datasets"]["synthetic-small"]
     truth = datasets.load("synthetic-small", max_frames=80).gt_world_T_imu
     poses = {}
-    for backend in ("deadreckon", "ekf", "isam2"):
+    for backend in ("deadreckon", "ekf", "ekf_invariant", "isam2"):
         t, poses[backend] = files.read_tum(bench_dir / "synthetic-small" / f"{backend}_trajectory.tum")
         m = summary["backends"][backend]
         assert np.isclose(metrics.ate(poses[backend], truth, "4dof"), m["ate_m"], rtol=1e-6, atol=1e-8)
