@@ -54,6 +54,9 @@ _COUNTERS = (
     "dropped_degenerate",  # of which: behind every camera observing them when a rebuild was needed
     "forced_relinearizations",  # extra updates, see ISAM2Config.relinearize_landmark_m
     "recoveries",  # failed updates recovered by dropping factors and rebuilding
+    "last_resort_rebuilds",  # recoveries that kept only the pose chain
+    "failed_marginalizations",  # fixed lag: an elimination that failed (the window is kept as it is)
+    "failed_marginal_covariances",  # result(marginal_ids): a landmark whose covariance GTSAM could not give
     "rebuilds",  # fresh ISAM2 objects built (recoveries and marginalisations)
     "marginalizations",
     "marginalized_poses",
@@ -420,38 +423,56 @@ class ISAM2Smoother(_GraphFrontEnd):
                 self._drop_landmark(lid)
                 self.stats["dropped_degenerate"] += 1
 
-    def _recover(self, exc: RuntimeError, k: int, start: int, new_values: gtsam.Values) -> None:
-        """Drop what GTSAM blames (or this frame's stereo factors) and rebuild, until an update succeeds."""
+    def _recover(self, exc: RuntimeError, k: int, start: int, new_values: gtsam.Values | None) -> None:
+        """Rebuild after a failed update, dropping as little as it takes, until a rebuild succeeds.
+
+        Each attempt drops what the error blames: the landmark GTSAM names; else (a pose, or no key)
+        the stereo factors of the frame being added (``start`` on in the ledger); else, when the
+        failure comes from an update that added nothing (forced relinearisation, final updates,
+        marginalisation), the landmarks seen in the newest frame. Degenerate landmarks go too. Only
+        when every attempt fails is the pose chain all that is kept (``last_resort_rebuilds``)."""
         self.stats["recoveries"] += 1
         self._snapshot(new_values)
-        for _ in range(self.config.max_recovery_attempts):
+        for attempt in range(self.config.max_recovery_attempts):
             key = G.key_from_error(str(exc))
             kind, index = G.key_kind(key) if key is not None else (None, -1)
             if kind == "l" and index in self._landmarks:
                 self._drop_landmark(index)
-            else:
-                # No landmark named (a pose, or an unparsed message): drop this frame's stereo factors.
-                lids = {self._factor_lm[p] for p in range(start, len(self._factors)) if self._factor_lm[p] >= 0}
-                if not lids:
+            elif attempt > 0 or kind is not None:
+                if not self._drop_frame_factors(start) and not self._drop_landmarks_of_frame(k):
                     break
-                for lid in lids:
-                    if lid in self._lm_factors and all(p >= start for p in self._lm_factors[lid]):
-                        self._drop_landmark(lid)  # seen for the first time in this frame
-                    else:
-                        for p in range(start, len(self._factors)):
-                            if self._factor_lm[p] == lid and self._factors[p] is not None:
-                                self._factors[p] = None
-                                self.stats["dropped_factors"] += 1
+            # (a first failure naming no key is retried as a plain rebuild at the cached estimates)
             self._drop_degenerate_landmarks()
             try:
                 self._rebuild()
                 return
             except RuntimeError as again:
                 exc = again
-        # Last resort, never reached in our runs: keep the pose chain only.
+        self.stats["last_resort_rebuilds"] += 1
         for lid in list(self._landmarks):
             self._drop_landmark(lid)
         self._rebuild()
+
+    def _drop_frame_factors(self, start: int) -> bool:
+        """Drop the stereo factors from ledger position ``start`` on (a landmark they introduced, whole)."""
+        lids = {self._factor_lm[p] for p in range(start, len(self._factors))
+                if self._factor_lm[p] >= 0 and self._factors[p] is not None}
+        for lid in lids:
+            if lid in self._lm_factors and all(p >= start for p in self._lm_factors[lid]):
+                self._drop_landmark(lid)  # seen for the first time in this frame
+            else:
+                for p in range(start, len(self._factors)):
+                    if self._factor_lm[p] == lid and self._factors[p] is not None:
+                        self._factors[p] = None
+                        self.stats["dropped_factors"] += 1
+        return bool(lids)
+
+    def _drop_landmarks_of_frame(self, k: int) -> bool:
+        """Drop the live landmarks whose latest accepted sighting is frame ``k``."""
+        lids = [lid for lid, last in self._landmarks.items() if last == k]
+        for lid in lids:
+            self._drop_landmark(lid)
+        return bool(lids)
 
     def _rebuild(self) -> None:
         """A fresh ISAM2 over the live factors, linearised at the cached estimates; compacts the ledger."""
@@ -502,6 +523,7 @@ class ISAM2Smoother(_GraphFrontEnd):
             gfg = marg_graph.linearize(lin_values)
             _, remaining = gfg.eliminatePartialMultifrontal(gtsam.KeyVector(sorted(drop)))
         except RuntimeError:
+            self.stats["failed_marginalizations"] += 1
             return  # leave the window as it is this time; try again at the next marginalisation
         for j in old_poses:
             self._frozen_poses[j] = self._cache[X(j)]
@@ -570,7 +592,7 @@ class ISAM2Smoother(_GraphFrontEnd):
                 try:
                     covs[lid] = self.isam.marginalCovariance(L(lid))
                 except RuntimeError:
-                    pass
+                    self.stats["failed_marginal_covariances"] += 1
         out = self._estimate(smoothed, np.array(self._online), lm, covs)
         out.stats["backend"] = "isam2"
         return out

@@ -208,6 +208,59 @@ def test_landmark_behind_the_camera_after_initialisation_is_recovered(tiny_drive
     assert np.all(np.isfinite(est.landmarks)) and np.all(np.isfinite(clean.landmarks))
 
 
+class _FailsOnce:
+    """An ISAM2 whose ``update`` after ``skip`` good ones raises as GTSAM does for an indeterminate
+    system, naming no key."""
+
+    def __init__(self, isam, skip: int = 0):
+        self.isam, self.skip, self.armed = isam, skip, True
+
+    def update(self, *args):
+        if self.armed and self.skip == 0:
+            self.armed = False
+            raise RuntimeError("Indeterminant linear system detected while working near variable")
+        self.skip -= 1
+        return self.isam.update(*args)
+
+    def __getattr__(self, name):
+        return getattr(self.isam, name)
+
+
+@pytest.mark.parametrize("where", ["final update", "forced relinearisation"])
+def test_a_failed_update_that_added_nothing_drops_little(tiny_drive, where):
+    """A failure in an update that adds no factor (result()'s final updates, a forced relinearisation)
+    is rebuilt at the cached estimates: no landmark is lost, and the pose chain alone is never all
+    that is left. (It used to delete every landmark.)"""
+    d = tiny_drive
+    sm = ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config(relinearize_landmark_m=1e-9))
+    for frame in frames(d):
+        if where == "forced relinearisation" and frame.k == d.num_frames - 1:
+            sm.isam = _FailsOnce(sm.isam, skip=1)  # the frame's own update passes, the forced one fails
+        sm.process(frame)
+    if where == "final update":
+        sm.isam = _FailsOnce(sm.isam)
+    est = sm.result()
+    if where == "forced relinearisation":
+        assert est.per_frame["forced_relinearization"][-1]
+    assert est.stats["recoveries"] == 1 and est.stats["last_resort_rebuilds"] == 0
+    assert est.stats["dropped_landmarks"] == 0 and est.stats["landmarks"] == est.stats["landmarks_added"]
+
+
+def test_a_failed_marginal_covariance_is_counted(tiny_drive):
+    d = tiny_drive
+    sm = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config()), d)
+    ids = np.array(sorted(sm._landmarks))[:3]
+
+    class Broken(_FailsOnce):
+        def marginalCovariance(self, key):
+            raise RuntimeError("indeterminate")
+
+    sm.isam = Broken(sm.isam)
+    sm.isam.armed = False
+    est = sm.result(marginal_ids=ids)
+    assert est.stats["failed_marginal_covariances"] == 3 and np.isnan(est.landmark_cov).all()
+
+
 # --- robustness and memory ---------------------------------------------------------------------
 
 def test_three_percent_outliers_still_beat_dead_reckoning():
