@@ -69,6 +69,24 @@ NOTES = [
 ]
 
 
+def robust_note(config: dict) -> str:
+    """Where the EKF's and iSAM2's treatments of outliers differ in this bench, and why."""
+    ekf, sm, noise = config.get("ekf", {}), config.get("isam2", {}), config.get("noise", {})
+    p, k = ekf.get("chi2_probability"), sm.get("huber_k")
+    gate, floor = sm.get("reprojection_probability"), sm.get("reprojection_floor_px")
+    return (
+        "Both backends see the same landmarks (one variable per id) and use the same noise model and "
+        f"disparity/depth gates (disparity > {noise.get('min_disparity')} px, depth <= {noise.get('max_depth')} m). "
+        "They differ in outlier handling, because a filter cannot revisit an observation: the EKF rejects an "
+        + (f"observation whose 4-dof innovation d² exceeds the χ²(4) {p} quantile, " if p is not None else "no observation by its innovation, ")
+        + "while iSAM2 "
+        + (f"downweights with a Huber kernel (k = {k} on the whitened residual) " if k is not None else "uses no robust kernel ")
+        + (f"and rejects an observation of a known landmark only if its predicted reprojection fails the χ²(4) {gate} "
+           f"test and is off by more than {floor} px." if gate is not None else "and rejects nothing by reprojection.")
+        + " The d² and map comparison below therefore also reflect these differences on data with outliers."
+    )
+
+
 def preamble(summary: dict) -> str:
     linearisation = summary.get("config", {}).get("ekf", {}).get("linearisation", "standard")
     noise = ("each dataset's noise fitted from its own data, in its noise.toml" if summary.get("calibrated")
@@ -83,7 +101,7 @@ def markdown(summary: dict, figures: dict[str, list[tuple[str, str]]]) -> str:
         lines += [f"## {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
         lines += ["| " + " | ".join(r) + " |" for r in rows]
         lines.append("")
-    lines += ["## Notes", ""] + [f"- {n}" for n in NOTES] + [""]
+    lines += ["## Notes", ""] + [f"- {n}" for n in NOTES + [robust_note(summary.get("config", {}))]] + [""]
     for name, figs in figures.items():
         lines += [f"## {name}", ""]
         for fname, caption in figs:
@@ -103,7 +121,8 @@ def _html(summary: dict, figures: dict[str, list[tuple[str, str]]], folder: Path
         parts.append(f"<h2>{esc(title)}</h2><table><tr>" + "".join(f"<th>{esc(h)}</th>" for h in header) + "</tr>")
         parts += ["<tr>" + "".join(f"<td>{esc(c)}</td>" for c in r) + "</tr>" for r in rows]
         parts.append("</table>")
-    parts.append("<h2>Notes</h2><ul>" + "".join(f"<li>{esc(n)}</li>" for n in NOTES) + "</ul>")
+    notes = NOTES + [robust_note(summary.get("config", {}))]
+    parts.append("<h2>Notes</h2><ul>" + "".join(f"<li>{esc(n)}</li>" for n in notes) + "</ul>")
     for name, figs in figures.items():
         parts.append(f"<h2>{esc(name)}</h2>")
         for fname, caption in figs:

@@ -68,4 +68,5 @@ def test_report_is_self_contained_with_every_figure(bench_dir):
     md = (bench_dir / "report.md").read_text()
     assert all(name in md for name in pngs)
     assert (bench_dir / "config.toml").is_file()
+    assert "Huber kernel (k = 2.8" in md and "χ²(4) 0.999 quantile" in md  # where the backends differ
     assert not any(p.name.startswith(".") for p in bench_dir.parent.iterdir()), "staging folder left behind"

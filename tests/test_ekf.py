@@ -368,14 +368,18 @@ def test_modes(small_drive):
     assert all(len(v) == small_drive.num_frames for v in slam.per_frame.values())
 
 
-@pytest.mark.parametrize("seed", [1, 2])
-def test_slam_with_outliers_beats_dead_reckoning(seed):
-    data = synthetic.generate(synthetic.preset("small", seed=seed, frames=200, outlier_fraction=0.03))
-    slam = run(data)
-    dead = run(data, mode="deadreckon")
-    assert slam.stats["gated_chi2"] > 0.01 * data.observations.count
-    assert ate(slam, data) < 0.5 * ate(dead, data)
-    assert np.all(np.isfinite(slam.world_T_imu)) and slam.stats["numerical_failures"] == 0
+def test_slam_with_outliers_beats_dead_reckoning():
+    """Seeds 0-7 of a 200-frame drive with 3% outliers: on every seed SLAM beats dead reckoning (the
+    gate keeps the outliers from making vision worse than none), and on the median seed by 2x. A single
+    seed's ratio is noisy: dead reckoning's own error ranges 0.2-0.7 m over these seeds."""
+    ratios = []
+    for seed in range(8):
+        data = synthetic.generate(synthetic.preset("small", seed=seed, frames=200, outlier_fraction=0.03))
+        slam = run(data)
+        assert slam.stats["gated_chi2"] > 0.01 * data.observations.count
+        assert np.all(np.isfinite(slam.world_T_imu)) and slam.stats["numerical_failures"] == 0
+        ratios.append(ate(slam, data) / ate(run(data, mode="deadreckon"), data))
+    assert max(ratios) < 1.0 and np.median(ratios) < 0.5, ratios
 
 
 def test_landmark_initial_covariance():

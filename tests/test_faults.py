@@ -27,6 +27,18 @@ def keep_rows(ds, mask, pixels=None, landmark_ids=None):
     return replace(ds, observations=Observations.from_triplets(ds.num_frames, frames[mask], ids[mask], px[mask]))
 
 
+def outliers(ds, fraction=0.03, seed=0):
+    """``fraction`` of the observations replaced by random stereo pixels (as the generator draws them),
+    the drive otherwise unchanged (its velocities, so dead reckoning, are the clean drive's)."""
+    rng = np.random.default_rng(seed)
+    px = ds.observations.pixels.copy()
+    bad = rng.random(len(px)) < fraction
+    n = int(bad.sum())
+    uL, v = rng.uniform(0, 1241, n), rng.uniform(0, 376, n)
+    px[bad] = np.stack([uL, v, uL - rng.uniform(1.0, 60.0, n), v + rng.normal(0, 1.0, n)], 1)
+    return keep_rows(ds, np.ones(len(px), bool), pixels=px)
+
+
 def no_features(ds):
     """20 frames without a single observation."""
     frames = ds.observations.frames_of_rows()
@@ -70,7 +82,7 @@ def reused_id(ds):
 
 
 FAULTS = {
-    "3% outliers": lambda: (drive(outlier_fraction=0.03), None),
+    "3% outliers": lambda: (outliers(drive()), None),
     "20 frames without features": lambda: (no_features(drive()), None),
     "1 s time gap": lambda: (time_gap(drive()), None),
     "zero/negative disparity": lambda: bad_disparity(drive()),
@@ -83,7 +95,10 @@ FAULTS = {
 def test_backends_run_to_the_end_with_bounded_error(fault):
     ds, injected = FAULTS[fault]()
     dead = runner.run(ds, "deadreckon", CFG)
-    bound = max(2.0 * metrics.ate(dead.estimate.world_T_imu, ds.gt_world_T_imu, "none"), 0.5)
+    # Vision must not make things worse than no vision by more than 2x under a fault that removes
+    # information, and must beat dead reckoning where it only adds outliers (the gates' job).
+    dead_ate = metrics.ate(dead.estimate.world_T_imu, ds.gt_world_T_imu, "none")
+    bound = dead_ate if fault == "3% outliers" else 2.0 * dead_ate
     for backend, cfg in RUNS:
         result = runner.run(ds, backend, cfg)
         est = result.estimate

@@ -318,3 +318,27 @@ def test_duplicates_and_delayed_initialisation_match_the_ekf():
         assert a.stats[key] == b.stats[key] == expected, key
     for est in (a, b):  # landmark 5 triangulated from its last sighting, 17 m ahead of the (still) camera
         assert np.isclose(cam.world_to_camera(np.eye(4), est.landmarks[0])[2], 17.0, rtol=0.02)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_default_config_is_within_ten_percent_of_the_batch_optimum(seed):
+    """The default iSAM2 (relinearisation threshold 0.1, skip 10, two final forced updates) against LM
+    run to convergence on its own graph: the smoothed trajectory's ATE within 10% of the optimum's, the
+    accuracy a bench user would lose by not using batch (seeds 0-2 of the small drive)."""
+    d = synthetic.generate(synthetic.preset("small", seed=seed))
+    sm = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config()), d)
+    est = sm.result()
+    batch = G.solve_batch(sm.graph(), sm.values(), "lm")
+    optimum = np.array([batch.atPose3(G.X(k)).matrix() for k in range(d.num_frames)])
+    assert _ate(est.smoothed_world_T_imu, d.gt_world_T_imu) <= 1.1 * _ate(optimum, d.gt_world_T_imu)
+
+
+def test_online_is_each_pose_right_after_its_frame_and_smoothed_is_the_end(tiny_drive):
+    d, k = tiny_drive, 20
+    est = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config()), d).result()
+    upto = ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config())
+    for frame in list(frames(d))[: k + 1]:
+        upto.process(frame)
+    np.testing.assert_allclose(est.world_T_imu[k], upto.isam.calculateEstimatePose3(G.X(k)).matrix(), atol=1e-12)
+    assert np.abs(est.smoothed_world_T_imu[k] - est.world_T_imu[k]).max() > 1e-4  # later frames moved it
+    np.testing.assert_allclose(est.smoothed_world_T_imu[-1], est.world_T_imu[-1], atol=0.05)

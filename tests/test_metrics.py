@@ -65,3 +65,27 @@ def test_d2_is_chi_square():
     d2 = metrics.pose_d2(est, np.tile(P, (n, 1, 1)), ref)
     assert abs(d2.mean() - 6.0) < 0.3
 
+
+
+def test_4dof_ate_is_the_best_yaw_and_translation():
+    """The closed-form position + yaw alignment against a brute-force search over yaw (for each yaw the
+    best translation is the mean difference), on a trajectory with pitch and roll the alignment must
+    not use."""
+    rng = np.random.default_rng(0)
+    ref = np.tile(np.eye(4), (60, 1, 1))
+    ref[:, :3, 3] = np.cumsum(rng.normal(size=(60, 3)) * [1.0, 0.6, 0.2], axis=0)
+    G = se3.exp(np.array([3.0, -1.0, 0.5, 0.02, -0.03, 0.7]))  # a yaw of ~0.7 rad plus some tilt
+    est = G @ ref
+    est[:, :3, 3] += rng.normal(scale=0.3, size=(60, 3))
+
+    def rmse_at(yaw):
+        c, s = np.cos(yaw), np.sin(yaw)
+        p = est[:, :3, 3] @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T
+        d = ref[:, :3, 3] - p
+        return np.sqrt(np.mean(np.sum((d - d.mean(0)) ** 2, axis=1)))
+
+    grid = np.linspace(-np.pi, np.pi, 20001)
+    best = grid[np.argmin([rmse_at(y) for y in grid])]
+    fine = np.linspace(best - 1e-3, best + 1e-3, 2001)
+    assert abs(metrics.ate(est, ref, "4dof") - min(rmse_at(y) for y in fine)) < 1e-7
+    assert metrics.ate(est, ref, "se3") < metrics.ate(est, ref, "4dof")  # the tilt is left for 4-DoF
