@@ -92,15 +92,17 @@ def build_parser() -> argparse.ArgumentParser:
     _config(p, linearisation=False)
     _selection(p)
 
-    p = sub.add_parser("consistency", help="Monte Carlo NEES of the EKF over seeds of the synthetic generator")
-    p.add_argument("data", nargs="?", default="synthetic", choices=["synthetic", "synthetic-small"],
-                   help="the generator's drive (default synthetic, 400 frames)")
-    p.add_argument("--runs", type=int, default=25, metavar="N")
+    p = sub.add_parser("consistency", help="the EKF against iSAM2 on DATA (matched configuration), or with --runs "
+                                           "the Monte Carlo NEES over seeds of the synthetic generator")
+    p.add_argument("data", nargs="?", default="synthetic", metavar="DATA",
+                   help="a dataset file or built-in name (default synthetic); with --runs, synthetic or synthetic-small")
+    p.add_argument("--runs", type=int, default=None, metavar="N", help="Monte Carlo over N seeds (every linearisation)")
     p.add_argument("--jobs", type=int, default=1, metavar="J")
     p.add_argument("--landmark-range", type=float, default=None, metavar="M",
                    help="landmarks are seen up to M m (default 60, the built-in drive's)")
     p.add_argument("--out", type=Path, default=Path("results/consistency"), metavar="DIR")
-    _config(p, linearisation=False)  # every linearisation is run
+    _config(p)
+    _selection(p)
     return parser
 
 
@@ -198,10 +200,29 @@ def cmd_calibrate(args) -> int:
     return 0 if result.converged else 1
 
 
+def check_one(args) -> int:
+    """`vislam consistency DATA`: exit 0 when every check passes, 1 when one fails."""
+    from bench import config, consistency, runner
+    from bench.files import StagedDir
+
+    cfg = config.from_args(args)
+    dataset = runner.load_selected(args.data, args)
+    report, ekf, smoother = consistency.check(dataset, cfg)
+    with StagedDir(args.out) as stage:
+        consistency.write_check(stage, dataset.name, report, ekf, smoother, cfg)
+    print(f"{cfg.ekf.linearisation} EKF vs iSAM2 on {dataset.name}: {report}")
+    print(f"report: {args.out / 'report.html'}")
+    return 0 if report.passed else 1
+
+
 def cmd_consistency(args) -> int:
     from bench import config, consistency
     from bench.files import StagedDir
 
+    if args.runs is None:
+        return check_one(args)
+    if args.data not in ("synthetic", "synthetic-small"):
+        raise DatasetError(f"--runs draws the generator's drives: DATA must be synthetic or synthetic-small, got {args.data}")
     if args.runs < 2 or args.jobs < 1:
         raise DatasetError("--runs must be >= 2 and --jobs >= 1")
     if args.landmark_range is not None and not args.landmark_range > 1.0:

@@ -2,8 +2,17 @@
 
 `compare` checks one run: per-pose ``d2`` of the EKF against the smoother's online estimate
 (median <= 1, 95th percentile <= chi2(6) 95% = 12.59), the fraction of common landmarks with
-``d2 <= 9`` (>= 90%), and the trajectory difference small against the travelled distance. Each
-failed check says what drifted. `monte_carlo` runs seeds of the synthetic generator and returns the
+``d2 <= 9`` (>= 90%), the trajectory difference small against the travelled distance, and the
+EKF's pose covariance against the smoother's online marginal covariance at the same frames
+(`covariance_ratios`). Each failed check says what drifted.
+
+The covariance check. On the same data the filtering posterior of pose k is one distribution; the
+EKF approximates it, the smoother (relinearising) computes it, so a consistent EKF has
+``P_ekf ~ P_sm`` and an overconfident one ``P_ekf < P_sm`` along some direction. The generalised
+eigenvalues ``lambda`` of ``(P_ekf, P_sm)`` say by how much in each direction (``lambda = 1``: the
+same; ``0.5``: half the variance). The check asks the smallest of them, on the median sampled
+frame, to be at least ``1/sqrt(2)``: the geometric midpoint between a consistent filter (1) and one
+2x overconfident (0.5), so that a 2x shrink of a consistent EKF's covariance fails it. `monte_carlo` runs seeds of the synthetic generator and returns the
 ANEES over time of each EKF linearisation (`VARIANTS`) with its two-sided 95% chi-square bounds.
 """
 
@@ -22,6 +31,7 @@ D2_MEDIAN_MAX = 1.0
 D2_P95_MAX = 12.59  # chi2(6) 95%
 LANDMARK_FRACTION_MIN = 0.90
 TRAJ_RMSE_FRACTION_MAX = 0.01  # of the travelled distance
+COVARIANCE_RATIO_MIN = 2.0**-0.5  # smallest generalised eigenvalue of (P_ekf, P_sm), median frame
 VARIANTS = ("standard", "fej", "invariant")  # the EKF linearisations of the Monte Carlo (EKFConfig.linearisation)
 
 
@@ -32,6 +42,7 @@ class ConsistencyReport:
     landmark_fraction: float
     traj_rmse_m: float
     travelled_m: float
+    covariance_ratio: float | None = None  # median over sampled frames of the smallest eigenvalue of (P_ekf, P_sm)
     failures: list[str] = field(default_factory=list)
 
     @property
@@ -40,8 +51,21 @@ class ConsistencyReport:
 
     def __str__(self) -> str:
         head = (f"pose d2 median {self.d2_median:.3g}, p95 {self.d2_p95:.3g}; landmarks d2<=9 "
-                f"{100 * self.landmark_fraction:.1f}%; traj RMSE {self.traj_rmse_m:.3g} m over {self.travelled_m:.0f} m")
+                f"{100 * self.landmark_fraction:.1f}%; traj RMSE {self.traj_rmse_m:.3g} m over {self.travelled_m:.0f} m; "
+                f"covariance ratio {self.covariance_ratio if self.covariance_ratio is None else round(self.covariance_ratio, 3)}")
         return head if self.passed else head + "\n  " + "\n  ".join(self.failures)
+
+
+def covariance_ratios(ekf: Estimate, smoother: Estimate) -> tuple[np.ndarray, np.ndarray]:
+    """Frames (n,) where the smoother has its online pose covariance (not frame 0, the shared prior)
+    and the generalised eigenvalues (n, 6) of ``(P_ekf, P_sm)`` there, ascending: the eigenvalues of
+    ``L^-1 P_ekf L^-T`` with ``P_sm = L L^T``."""
+    if smoother.pose_cov is None:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 6))
+    frames = np.flatnonzero(np.all(np.isfinite(smoother.pose_cov), axis=(1, 2)))
+    frames = frames[frames > 0]
+    L_inv = np.linalg.inv(np.linalg.cholesky(smoother.pose_cov[frames]))
+    return frames, np.linalg.eigvalsh(L_inv @ ekf.pose_cov[frames] @ np.swapaxes(L_inv, 1, 2))
 
 
 def compare(ekf: Estimate, smoother: Estimate) -> ConsistencyReport:
@@ -54,6 +78,9 @@ def compare(ekf: Estimate, smoother: Estimate) -> ConsistencyReport:
         traj_rmse_m=float(np.sqrt(np.mean(diff.position**2))),
         travelled_m=float(metrics.travelled(smoother.world_T_imu)[-1]),
     )
+    frames, ratios = covariance_ratios(ekf, smoother)
+    if frames.size:
+        report.covariance_ratio = float(np.median(ratios[:, 0]))
     worst = int(np.argmax(d2))
     if report.d2_median > D2_MEDIAN_MAX:
         report.failures.append(f"pose d2 median {report.d2_median:.3g} > {D2_MEDIAN_MAX}: the EKF's poses drifted from "
@@ -67,6 +94,13 @@ def compare(ekf: Estimate, smoother: Estimate) -> ConsistencyReport:
         bad = common[np.argsort(lm_d2)[-3:]]
         report.failures.append(f"only {100 * report.landmark_fraction:.1f}% of {common.size} common landmarks have "
                                f"d2 <= 9 (< {100 * LANDMARK_FRACTION_MIN:.0f}%): the EKF's map drifted (worst ids {bad.tolist()})")
+    if not frames.size:
+        report.failures.append("the smoother has no online pose covariances (ISAM2Config.online_covariance_every)")
+    elif report.covariance_ratio < COVARIANCE_RATIO_MIN:
+        worst_k = int(frames[np.argmin(ratios[:, 0])])
+        report.failures.append(f"the EKF's pose covariance is below the smoother's by more than sqrt(2) in some direction "
+                               f"(median smallest generalised eigenvalue {report.covariance_ratio:.3g} < "
+                               f"{COVARIANCE_RATIO_MIN:.3g}): overconfident (worst frame {worst_k}, {ratios[:, 0].min():.3g})")
     if report.traj_rmse_m > TRAJ_RMSE_FRACTION_MAX * max(report.travelled_m, 1.0):
         report.failures.append(f"trajectory difference RMSE {report.traj_rmse_m:.3g} m exceeds "
                                f"{100 * TRAJ_RMSE_FRACTION_MAX:.0f}% of the {report.travelled_m:.0f} m travelled")
@@ -177,3 +211,92 @@ def write_report(out, mc: dict, cfg) -> None:
         f"<p>{html.escape(setup_text(mc))}</p>"
         "<table border=1 cellpadding=4><tr><th>EKF linearisation</th><th>mean ANEES</th><th>final ANEES</th><th>time in bounds</th></tr>"
         f"{html_rows}</table><img style='max-width:100%' src='data:image/png;base64,{img}'></body></html>")
+
+
+def matched(cfg, num_frames: int):
+    """The configuration of the EKF-vs-smoother check: both backends share the noise models, priors and
+    disparity/depth gates, neither has an outlier gate or a robust kernel (they test and weigh
+    different things), and the smoother relinearises every update and samples ~20 online pose
+    covariances, so that its online estimate is the reference the EKF should match."""
+    return dataclasses.replace(
+        cfg,
+        ekf=dataclasses.replace(cfg.ekf, chi2_probability=None, mode="slam"),
+        isam2=dataclasses.replace(cfg.isam2, huber_k=None, reprojection_probability=None, relinearize_skip=1,
+                                  relinearize_threshold=0.01, online_covariance_every=max(1, num_frames // 20)),
+    )
+
+
+def check(dataset, cfg) -> tuple[ConsistencyReport, Estimate, Estimate]:
+    """The EKF of ``cfg.ekf.linearisation`` against iSAM2 on ``dataset``, in the `matched` configuration."""
+    from bench import runner
+
+    run_cfg = matched(cfg, dataset.num_frames)
+    ekf = runner.run(dataset, "ekf", run_cfg).estimate
+    smoother = runner.run(dataset, "isam2", run_cfg).estimate
+    return compare(ekf, smoother), ekf, smoother
+
+
+def write_check(out, name: str, report: ConsistencyReport, ekf: Estimate, smoother: Estimate, cfg) -> None:
+    """``consistency.json``, the two figures (pose d2 and covariance ratio over time, with their limits),
+    ``report.md``/``report.html`` and the resolved ``config.toml`` into ``out``."""
+    import base64
+    import html
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from bench import config, files
+
+    diff = metrics.ekf_vs_smoother(ekf, smoother)
+    frames, ratios = covariance_ratios(ekf, smoother)
+    figs = []
+    fig, ax = plt.subplots(figsize=(7.5, 3.5))
+    ax.semilogy(np.maximum(diff.pose_d2, 1e-6), lw=1, color="tab:blue", label="pose d² (EKF vs iSAM2 online)")
+    ax.axhline(D2_MEDIAN_MAX, color="tab:green", ls="--", label=f"median limit {D2_MEDIAN_MAX}")
+    ax.axhline(D2_P95_MAX, color="tab:red", ls="--", label=f"95th percentile limit {D2_P95_MAX}")
+    ax.set_xlabel("frame"), ax.set_ylabel("d²"), ax.legend(fontsize=7)
+    figs.append(("pose_d2.png", "Per-pose d² of the EKF against iSAM2's online estimate, with the median and tail limits."))
+    fig.tight_layout(), fig.savefig(out / figs[-1][0], dpi=110), plt.close(fig)
+    fig, ax = plt.subplots(figsize=(7.5, 3.5))
+    if frames.size:
+        ax.semilogy(frames, ratios[:, 0], "o-", ms=3, color="tab:blue", label="smallest eigenvalue of (P_ekf, P_sm)")
+        ax.semilogy(frames, ratios[:, -1], "o-", ms=3, color="tab:gray", label="largest")
+    ax.axhline(1.0, color="black", lw=0.8)
+    ax.axhline(COVARIANCE_RATIO_MIN, color="tab:red", ls="--", label=f"limit 1/√2 (median frame)")
+    ax.set_xlabel("frame"), ax.set_ylabel("variance ratio"), ax.legend(fontsize=7)
+    figs.append(("covariance_ratio.png", "Generalised eigenvalues of the EKF's pose covariance against the smoother's "
+                                         "online marginal at the sampled frames: below 1, the EKF is more confident."))
+    fig.tight_layout(), fig.savefig(out / figs[-1][0], dpi=110), plt.close(fig)
+    linearisation = cfg.ekf.linearisation
+    summary = {"dataset": name, "linearisation": linearisation, "passed": report.passed, "failures": report.failures,
+               "d2_median": report.d2_median, "d2_p95": report.d2_p95, "landmark_fraction": report.landmark_fraction,
+               "traj_rmse_m": report.traj_rmse_m, "travelled_m": report.travelled_m,
+               "covariance_ratio": report.covariance_ratio,
+               "limits": {"d2_median_max": D2_MEDIAN_MAX, "d2_p95_max": D2_P95_MAX,
+                          "landmark_fraction_min": LANDMARK_FRACTION_MIN, "traj_rmse_fraction_max": TRAJ_RMSE_FRACTION_MAX,
+                          "covariance_ratio_min": COVARIANCE_RATIO_MIN}}
+    files.write_json(out / "consistency.json", summary)
+    (out / "config.toml").write_text(config.to_toml(matched(cfg, len(ekf.world_T_imu))))
+    rows = [("pose d² median", f"{report.d2_median:.3g}", f"≤ {D2_MEDIAN_MAX}"),
+            ("pose d² 95th percentile", f"{report.d2_p95:.3g}", f"≤ {D2_P95_MAX}"),
+            ("landmarks with d² ≤ 9", f"{100 * report.landmark_fraction:.1f}%", f"≥ {100 * LANDMARK_FRACTION_MIN:.0f}%"),
+            ("trajectory difference RMSE", f"{report.traj_rmse_m:.3g} m", f"≤ {100 * TRAJ_RMSE_FRACTION_MAX:.0f}% of {report.travelled_m:.0f} m"),
+            ("covariance ratio (median frame, smallest eigenvalue)",
+             "—" if report.covariance_ratio is None else f"{report.covariance_ratio:.3g}", f"≥ 1/√2 = {COVARIANCE_RATIO_MIN:.3f}")]
+    verdict = "all checks pass" if report.passed else "FAILED: " + "; ".join(report.failures)
+    title = f"vislam consistency: the {linearisation} EKF against iSAM2 on {name}"
+    md = [f"# {title}", "", __doc__.split("The covariance check.")[1].strip().replace("\n", " "), "", verdict, "",
+          "| check | value | limit |", "|---|---|---|"] + [f"| {a} | {b} | {c} |" for a, b, c in rows] + [""]
+    md += [f"![{c}]({f})\n\n*{c}*\n" for f, c in figs]
+    (out / "report.md").write_text("\n".join(md))
+    imgs = "".join(f"<figure><img style='max-width:100%' alt='{html.escape(c)}' src='data:image/png;base64,"
+                   f"{base64.b64encode((out / f).read_bytes()).decode()}'><figcaption>{html.escape(c)}</figcaption></figure>"
+                   for f, c in figs)
+    table = "".join(f"<tr><td>{html.escape(a)}</td><td>{html.escape(b)}</td><td>{html.escape(c)}</td></tr>" for a, b, c in rows)
+    (out / "report.html").write_text(
+        f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title></head><body "
+        f"style='font-family:sans-serif;max-width:900px;margin:2em auto'><h1>{html.escape(title)}</h1>"
+        f"<p>{html.escape(verdict)}</p><table border=1 cellpadding=4><tr><th>check</th><th>value</th><th>limit</th></tr>"
+        f"{table}</table>{imgs}</body></html>")

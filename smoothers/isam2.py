@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from core import chi2
+from core import chi2, se3
 from core.camera import StereoCamera
 from core.estimation import DelayedInitialisation, Estimate, Frame, NoiseModel, motion_increment, repeated_rows
 from smoothers import graph as G
@@ -95,6 +95,10 @@ class ISAM2Config:
     # linearisation, can land behind the cameras and drag the poses. None = plain iSAM2.
     relinearize_landmark_m: float | None = 1.0
     final_updates: int = 2  # extra forced-relinearisation iSAM2 updates in result(), 0 = none
+    # Every this many frames, the online marginal covariance of the new pose (right after its update,
+    # in Estimate.pose_cov, NaN on the other frames): what the EKF's pose covariance should match.
+    # Each costs a marginal (tens of ms). None = no pose covariances.
+    online_covariance_every: int | None = None
     max_recovery_attempts: int = 5  # per failed update, before falling back to the pose chain
     batch_method: str = "lm"  # BatchSmoother: "lm" (diagonal damping) or "dogleg"
     batch_max_iterations: int = 100
@@ -109,6 +113,9 @@ class ISAM2Config:
             raise ValueError(f"factorization must be 'CHOLESKY' or 'QR', got {self.factorization!r}")
         if self.batch_method not in ("lm", "dogleg"):
             raise ValueError(f"batch_method must be 'lm' or 'dogleg', got {self.batch_method!r}")
+        every = self.online_covariance_every
+        if every is not None and not (isinstance(every, int) and not isinstance(every, bool) and every >= 1):
+            raise ValueError(f"online_covariance_every must be a whole number >= 1 or None, got {every!r}")
         if self.fixed_lag is not None and not (isinstance(self.fixed_lag, int) and self.fixed_lag >= 2):
             raise ValueError(f"fixed_lag must be at least 2 frames (or None), got {self.fixed_lag!r}")
         for name in ("huber_k", "relinearize_landmark_m"):
@@ -299,6 +306,7 @@ class ISAM2Smoother(_GraphFrontEnd):
         self._frozen_poses: dict[int, np.ndarray] = {}  # marginalised poses: their last estimate
         self._frozen_landmarks: dict[int, np.ndarray] = {}
         self._first_live_pose = 0
+        self._online_cov: dict[int, np.ndarray] = {}  # frame -> 6x6 [dp; dtheta], ISAM2Config.online_covariance_every
         self._held: gtsam.KeyList | None = None  # all keys, for noRelinKeys (None = rebuild lazily)
         self._per_frame.update({"forced_relinearization": [], "variables_relinearized": [], "variables_reeliminated": [], "live_factors": []})
 
@@ -371,6 +379,12 @@ class ISAM2Smoother(_GraphFrontEnd):
         pose = self.isam.calculateEstimatePose3(X(k)).matrix()
         self._cache[X(k)] = pose
         self._online.append(pose)
+        every = self.config.online_covariance_every
+        if every is not None and k % every == 0:
+            try:
+                self._online_cov[k] = se3.covariance_from_gtsam(self.isam.marginalCovariance(X(k)))
+            except RuntimeError:
+                self.stats["failed_marginal_covariances"] += 1
         if self.config.fixed_lag is not None and k >= self.config.fixed_lag and k % self.config.marginalize_every == 0:
             self._marginalize(k)
         self._per_frame["live_factors"].append(len(self._factors) - self._factors.count(None))
@@ -594,6 +608,10 @@ class ISAM2Smoother(_GraphFrontEnd):
                 except RuntimeError:
                     self.stats["failed_marginal_covariances"] += 1
         out = self._estimate(smoothed, np.array(self._online), lm, covs)
+        if self._online_cov:
+            out.pose_cov = np.full((self._k + 1, 6, 6), np.nan)
+            for k, P in self._online_cov.items():
+                out.pose_cov[k] = P
         out.stats["backend"] = "isam2"
         return out
 

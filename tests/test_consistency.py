@@ -39,7 +39,7 @@ def matched_config(max_depth=120.0):
         noise=dataclasses.replace(cfg.noise, max_depth=max_depth),
         ekf=dataclasses.replace(cfg.ekf, chi2_probability=None),
         isam2=dataclasses.replace(cfg.isam2, huber_k=None, reprojection_probability=None, relinearize_skip=1,
-                                  relinearize_threshold=0.01),
+                                  relinearize_threshold=0.01, online_covariance_every=6),
     )
 
 
@@ -89,6 +89,34 @@ def test_check_catches_the_standard_ekf_overconfidence(runs, request):
     runs = request.getfixturevalue(runs)
     report = consistency.compare(runs["standard"], runs["isam2"])
     assert any("median" in f for f in report.failures), str(report)
+
+
+@pytest.mark.parametrize("linearisation", CONSISTENT)
+@pytest.mark.parametrize("runs", ["fixed_runs", "kitti_runs"])
+def test_a_2x_overconfident_ekf_fails_the_covariance_check(runs, linearisation, request):
+    """Halving a consistent EKF's covariance (a realistic fault: a process or pixel noise model 2x too
+    tight) must trip the covariance check on every drive, where the unshrunk filter passes it."""
+    runs = request.getfixturevalue(runs)
+    ekf = runs[linearisation]
+    baseline = consistency.compare(ekf, runs["isam2"])
+    shrunk = consistency.compare(dataclasses.replace(ekf, pose_cov=ekf.pose_cov / 2.0), runs["isam2"])
+    assert baseline.covariance_ratio >= consistency.COVARIANCE_RATIO_MIN
+    assert any("covariance is below the smoother's" in f for f in shrunk.failures), str(shrunk)
+
+
+def test_the_standard_ekf_fails_the_covariance_check_on_the_fixed_drive(fixed_runs):
+    """Its information along the unobservable global transform halves a direction of its covariance."""
+    report = consistency.compare(fixed_runs["standard"], fixed_runs["isam2"])
+    assert any("covariance is below the smoother's" in f for f in report.failures), str(report)
+
+
+def test_covariance_ratios_are_the_generalised_eigenvalues(fixed_runs):
+    ekf, sm = fixed_runs["invariant"], fixed_runs["isam2"]
+    frames, ratios = consistency.covariance_ratios(ekf, sm)
+    assert frames.size >= 15 and 0 not in frames
+    k = frames[3]
+    lam = np.sort(np.real(np.linalg.eigvals(np.linalg.solve(sm.pose_cov[k], ekf.pose_cov[k]))))
+    np.testing.assert_allclose(ratios[3], lam, rtol=1e-8)
 
 
 # A 10x shrunk covariance: the consistent EKFs' d2 sit far below the tail and map limits, so only their
@@ -149,3 +177,20 @@ def test_monte_carlo_cli_rejects_a_bad_range(tmp_path, capsys):
     assert main(["consistency", "synthetic-small", "--runs", "3", "--landmark-range", "0.5", "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "--landmark-range" in err and err.count("\n") == 1 and not out.exists()
+
+
+def test_consistency_cli_checks_any_dataset(tmp_path, capsys):
+    """`vislam consistency DATA`: the checks with their limits and figures; exit 1 when one fails (the
+    standard EKF's overconfidence on the fixed-size small drive), 2 for a Monte Carlo on a file."""
+    out = tmp_path / "c"
+    code = main(["consistency", "synthetic-small", "--max-frames", "60", "--out", str(out)])
+    text = capsys.readouterr().out
+    summary = json.loads((out / "consistency.json").read_text())
+    assert code == (0 if summary["passed"] else 1) and "standard EKF vs iSAM2" in text
+    assert summary["limits"]["covariance_ratio_min"] == consistency.COVARIANCE_RATIO_MIN
+    assert summary["covariance_ratio"] is not None
+    for png in ("pose_d2.png", "covariance_ratio.png"):
+        assert (out / png).is_file()
+    assert "1/√2" in (out / "report.md").read_text() and "data:image/png;base64," in (out / "report.html").read_text()
+    assert tomllib.loads((out / "config.toml").read_text())["isam2"]["online_covariance_every"] == 3
+    assert main(["consistency", str(out / "config.toml"), "--runs", "3", "--out", str(tmp_path / "x")]) == 2
