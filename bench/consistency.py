@@ -12,7 +12,9 @@ EKF approximates it, the smoother (relinearising) computes it, so a consistent E
 eigenvalues ``lambda`` of ``(P_ekf, P_sm)`` say by how much in each direction (``lambda = 1``: the
 same; ``0.5``: half the variance). The check asks the smallest of them, on the median sampled
 frame, to be at least ``1/sqrt(2)``: the geometric midpoint between a consistent filter (1) and one
-2x overconfident (0.5), so that a 2x shrink of a consistent EKF's covariance fails it. `monte_carlo` runs seeds of the synthetic generator and returns the
+2x overconfident (0.5), so that a 2x shrink of a consistent EKF's covariance fails it. The same
+holds for the landmarks seen in the last frame, whose filtered and smoothed posteriors are one and
+the same (the 3x3 blocks against the smoother's final marginals, `landmark_covariance_ratios`). `monte_carlo` runs seeds of the synthetic generator and returns the
 ANEES over time of each EKF linearisation (`VARIANTS`) with its two-sided 95% chi-square bounds.
 """
 
@@ -31,7 +33,8 @@ D2_MEDIAN_MAX = 1.0
 D2_P95_MAX = 12.59  # chi2(6) 95%
 LANDMARK_FRACTION_MIN = 0.90
 TRAJ_RMSE_FRACTION_MAX = 0.01  # of the travelled distance
-COVARIANCE_RATIO_MIN = 2.0**-0.5  # smallest generalised eigenvalue of (P_ekf, P_sm), median frame
+COVARIANCE_RATIO_MIN = 2.0**-0.5  # smallest generalised eigenvalue of (P_ekf, P_sm), median frame / landmark
+FINAL_LANDMARKS = 20  # landmarks of the last frame whose smoother marginals the check computes
 VARIANTS = ("standard", "fej", "invariant")  # the EKF linearisations of the Monte Carlo (EKFConfig.linearisation)
 
 
@@ -43,6 +46,7 @@ class ConsistencyReport:
     traj_rmse_m: float
     travelled_m: float
     covariance_ratio: float | None = None  # median over sampled frames of the smallest eigenvalue of (P_ekf, P_sm)
+    landmark_covariance_ratio: float | None = None  # the same for the last frame's landmarks
     failures: list[str] = field(default_factory=list)
 
     @property
@@ -52,8 +56,33 @@ class ConsistencyReport:
     def __str__(self) -> str:
         head = (f"pose d2 median {self.d2_median:.3g}, p95 {self.d2_p95:.3g}; landmarks d2<=9 "
                 f"{100 * self.landmark_fraction:.1f}%; traj RMSE {self.traj_rmse_m:.3g} m over {self.travelled_m:.0f} m; "
-                f"covariance ratio {self.covariance_ratio if self.covariance_ratio is None else round(self.covariance_ratio, 3)}")
+                f"covariance ratio poses {_g(self.covariance_ratio)}, landmarks {_g(self.landmark_covariance_ratio)}")
         return head if self.passed else head + "\n  " + "\n  ".join(self.failures)
+
+
+def _g(value) -> str:
+    return "—" if value is None else f"{value:.3g}"
+
+
+def generalised_eigenvalues(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """Ascending eigenvalues (..., n) of ``(P, Q)``: those of ``L^-1 P L^-T`` with ``Q = L L^T``."""
+    L_inv = np.linalg.inv(np.linalg.cholesky(Q))
+    return np.linalg.eigvalsh(L_inv @ P @ np.swapaxes(L_inv, -1, -2))
+
+
+def final_landmarks(dataset, limit: int = FINAL_LANDMARKS) -> np.ndarray:
+    """Up to ``limit`` ids (evenly spread) of the landmarks observed in the last frame."""
+    ids = np.unique(dataset.observations.frame(dataset.num_frames - 1)[0])
+    return ids[np.linspace(0, ids.size - 1, min(limit, ids.size)).astype(int)] if ids.size else ids
+
+
+def landmark_covariance_ratios(ekf: Estimate, smoother: Estimate) -> tuple[np.ndarray, np.ndarray]:
+    """Ids (n,) where both have a 3x3 covariance and the generalised eigenvalues (n, 3) of (P_ekf, P_sm)."""
+    common, ie, js = metrics.common_landmarks(ekf.landmark_ids, smoother.landmark_ids)
+    if smoother.landmark_cov is None or not common.size:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 3))
+    ok = np.all(np.isfinite(smoother.landmark_cov[js]), axis=(1, 2)) & np.all(np.isfinite(ekf.landmark_cov[ie]), axis=(1, 2))
+    return common[ok], generalised_eigenvalues(ekf.landmark_cov[ie[ok]], smoother.landmark_cov[js[ok]])
 
 
 def covariance_ratios(ekf: Estimate, smoother: Estimate) -> tuple[np.ndarray, np.ndarray]:
@@ -64,8 +93,7 @@ def covariance_ratios(ekf: Estimate, smoother: Estimate) -> tuple[np.ndarray, np
         return np.zeros(0, dtype=np.int64), np.zeros((0, 6))
     frames = np.flatnonzero(np.all(np.isfinite(smoother.pose_cov), axis=(1, 2)))
     frames = frames[frames > 0]
-    L_inv = np.linalg.inv(np.linalg.cholesky(smoother.pose_cov[frames]))
-    return frames, np.linalg.eigvalsh(L_inv @ ekf.pose_cov[frames] @ np.swapaxes(L_inv, 1, 2))
+    return frames, generalised_eigenvalues(ekf.pose_cov[frames], smoother.pose_cov[frames])
 
 
 def compare(ekf: Estimate, smoother: Estimate) -> ConsistencyReport:
@@ -81,6 +109,9 @@ def compare(ekf: Estimate, smoother: Estimate) -> ConsistencyReport:
     frames, ratios = covariance_ratios(ekf, smoother)
     if frames.size:
         report.covariance_ratio = float(np.median(ratios[:, 0]))
+    lm_ids, lm_ratios = landmark_covariance_ratios(ekf, smoother)
+    if lm_ids.size:
+        report.landmark_covariance_ratio = float(np.median(lm_ratios[:, 0]))
     worst = int(np.argmax(d2))
     if report.d2_median > D2_MEDIAN_MAX:
         report.failures.append(f"pose d2 median {report.d2_median:.3g} > {D2_MEDIAN_MAX}: the EKF's poses drifted from "
@@ -101,6 +132,11 @@ def compare(ekf: Estimate, smoother: Estimate) -> ConsistencyReport:
         report.failures.append(f"the EKF's pose covariance is below the smoother's by more than sqrt(2) in some direction "
                                f"(median smallest generalised eigenvalue {report.covariance_ratio:.3g} < "
                                f"{COVARIANCE_RATIO_MIN:.3g}): overconfident (worst frame {worst_k}, {ratios[:, 0].min():.3g})")
+    if report.landmark_covariance_ratio is not None and report.landmark_covariance_ratio < COVARIANCE_RATIO_MIN:
+        worst_id = int(lm_ids[np.argmin(lm_ratios[:, 0])])
+        report.failures.append(f"the EKF's landmark covariances are below the smoother's by more than sqrt(2) in some "
+                               f"direction (median smallest generalised eigenvalue {report.landmark_covariance_ratio:.3g} "
+                               f"< {COVARIANCE_RATIO_MIN:.3g} over {lm_ids.size} landmarks of the last frame; worst id {worst_id})")
     if report.traj_rmse_m > TRAJ_RMSE_FRACTION_MAX * max(report.travelled_m, 1.0):
         report.failures.append(f"trajectory difference RMSE {report.traj_rmse_m:.3g} m exceeds "
                                f"{100 * TRAJ_RMSE_FRACTION_MAX:.0f}% of the {report.travelled_m:.0f} m travelled")
@@ -232,7 +268,7 @@ def check(dataset, cfg) -> tuple[ConsistencyReport, Estimate, Estimate]:
 
     run_cfg = matched(cfg, dataset.num_frames)
     ekf = runner.run(dataset, "ekf", run_cfg).estimate
-    smoother = runner.run(dataset, "isam2", run_cfg).estimate
+    smoother = runner.run(dataset, "isam2", run_cfg, marginal_ids=final_landmarks(dataset)).estimate
     return compare(ekf, smoother), ekf, smoother
 
 
@@ -273,7 +309,7 @@ def write_check(out, name: str, report: ConsistencyReport, ekf: Estimate, smooth
     summary = {"dataset": name, "linearisation": linearisation, "passed": report.passed, "failures": report.failures,
                "d2_median": report.d2_median, "d2_p95": report.d2_p95, "landmark_fraction": report.landmark_fraction,
                "traj_rmse_m": report.traj_rmse_m, "travelled_m": report.travelled_m,
-               "covariance_ratio": report.covariance_ratio,
+               "covariance_ratio": report.covariance_ratio, "landmark_covariance_ratio": report.landmark_covariance_ratio,
                "limits": {"d2_median_max": D2_MEDIAN_MAX, "d2_p95_max": D2_P95_MAX,
                           "landmark_fraction_min": LANDMARK_FRACTION_MIN, "traj_rmse_fraction_max": TRAJ_RMSE_FRACTION_MAX,
                           "covariance_ratio_min": COVARIANCE_RATIO_MIN}}
@@ -284,7 +320,9 @@ def write_check(out, name: str, report: ConsistencyReport, ekf: Estimate, smooth
             ("landmarks with d² ≤ 9", f"{100 * report.landmark_fraction:.1f}%", f"≥ {100 * LANDMARK_FRACTION_MIN:.0f}%"),
             ("trajectory difference RMSE", f"{report.traj_rmse_m:.3g} m", f"≤ {100 * TRAJ_RMSE_FRACTION_MAX:.0f}% of {report.travelled_m:.0f} m"),
             ("covariance ratio (median frame, smallest eigenvalue)",
-             "—" if report.covariance_ratio is None else f"{report.covariance_ratio:.3g}", f"≥ 1/√2 = {COVARIANCE_RATIO_MIN:.3f}")]
+             _g(report.covariance_ratio), f"≥ 1/√2 = {COVARIANCE_RATIO_MIN:.3f}"),
+            ("landmark covariance ratio (last frame's landmarks, median)", _g(report.landmark_covariance_ratio),
+             f"≥ 1/√2 = {COVARIANCE_RATIO_MIN:.3f}")]
     verdict = "all checks pass" if report.passed else "FAILED: " + "; ".join(report.failures)
     title = f"vislam consistency: the {linearisation} EKF against iSAM2 on {name}"
     md = [f"# {title}", "", __doc__.split("The covariance check.")[1].strip().replace("\n", " "), "", verdict, "",

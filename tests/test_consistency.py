@@ -53,7 +53,7 @@ def with_linearisation(cfg, linearisation):
 def all_runs(dataset, cfg):
     """The smoother and the EKF under every linearisation."""
     runs = {lin: runner.run(dataset, "ekf", with_linearisation(cfg, lin)).estimate for lin in LINEARISATIONS}
-    runs["isam2"] = runner.run(dataset, "isam2", cfg).estimate
+    runs["isam2"] = runner.run(dataset, "isam2", cfg, marginal_ids=consistency.final_landmarks(dataset)).estimate
     return runs
 
 
@@ -102,12 +102,18 @@ def test_a_2x_overconfident_ekf_fails_the_covariance_check(runs, linearisation, 
     shrunk = consistency.compare(dataclasses.replace(ekf, pose_cov=ekf.pose_cov / 2.0), runs["isam2"])
     assert baseline.covariance_ratio >= consistency.COVARIANCE_RATIO_MIN
     assert any("covariance is below the smoother's" in f for f in shrunk.failures), str(shrunk)
+    shrunk = consistency.compare(dataclasses.replace(ekf, landmark_cov=ekf.landmark_cov / 2.0), runs["isam2"])
+    assert baseline.landmark_covariance_ratio >= consistency.COVARIANCE_RATIO_MIN
+    assert any("landmark covariances are below" in f for f in shrunk.failures), str(shrunk)
 
 
-def test_the_standard_ekf_fails_the_covariance_check_on_the_fixed_drive(fixed_runs):
-    """Its information along the unobservable global transform halves a direction of its covariance."""
-    report = consistency.compare(fixed_runs["standard"], fixed_runs["isam2"])
-    assert any("covariance is below the smoother's" in f for f in report.failures), str(report)
+@pytest.mark.parametrize("runs", ["fixed_runs", "kitti_runs"])
+def test_the_standard_ekf_fails_the_covariance_checks(runs, request):
+    """Its information along the unobservable global transform shrinks its map's covariance below the
+    smoother's by 2-3x in some direction on both drives (and its poses' on the fixed drive)."""
+    runs = request.getfixturevalue(runs)
+    report = consistency.compare(runs["standard"], runs["isam2"])
+    assert any("landmark covariances are below" in f for f in report.failures), str(report)
 
 
 def test_covariance_ratios_are_the_generalised_eigenvalues(fixed_runs):
