@@ -1,10 +1,17 @@
 """Consistency of the EKF with the smoother, and Monte Carlo NEES against ground truth.
 
 `compare` checks one run: per-pose ``d2`` of the EKF against the smoother's online estimate
-(median <= 1, 95th percentile <= chi2(6) 95% = 12.59), the fraction of common landmarks with
-``d2 <= 9`` (>= 90%), the trajectory difference small against the travelled distance, and the
+(median <= 5.35 and 95th percentile <= 12.59, those of chi2(6)), the fraction of common landmarks
+with ``d2 <= 9`` (>= 90%), the trajectory difference small against the travelled distance, and the
 EKF's pose covariance against the smoother's online marginal covariance at the same frames
 (`covariance_ratios`). Each failed check says what drifted.
+
+The d2 limits. Two estimates from the same data are not independent: with an efficient smoother
+and a consistent EKF, ``e = x_ekf - x_sm`` has covariance ``P_ekf - P_sm`` (Hausman 1978), so
+``P_ekf^-1/2 e`` has a covariance ``I - P_ekf^-1/2 P_sm P_ekf^-1/2 <= I`` and ``d2 = e^T P_ekf^-1 e``
+is stochastically below chi2(6) (chi2(3) for a landmark). Its quantiles bound those of d2 from
+above: a d2 beyond them means the EKF's estimate moved away from the smoother's by more than its
+own covariance allows. Overconfidence with a small difference is the covariance check's to catch.
 
 The covariance check. On the same data the filtering posterior of pose k is one distribution; the
 EKF approximates it, the smoother (relinearising) computes it, so a consistent EKF has
@@ -29,8 +36,8 @@ from bench import metrics
 from core import chi2
 from core.estimation import Estimate
 
-D2_MEDIAN_MAX = 1.0
-D2_P95_MAX = 12.59  # chi2(6) 95%
+D2_MEDIAN_MAX = round(chi2.quantile(0.5, 6), 2)  # 5.35: d2 is stochastically below chi2(6) (module docstring)
+D2_P95_MAX = round(chi2.quantile(0.95, 6), 2)  # 12.59
 LANDMARK_FRACTION_MIN = 0.90
 TRAJ_RMSE_FRACTION_MAX = 0.01  # of the travelled distance
 COVARIANCE_RATIO_MIN = 2.0**-0.5  # smallest generalised eigenvalue of (P_ekf, P_sm), median frame / landmark

@@ -63,8 +63,9 @@ NOTES = [
     "linearisation beside it. NEES: mean pose d² against the truth (6 expected); NIS/dof: the EKF's innovations "
     "against their covariance over the drive (1 expected).",
     "EKF vs iSAM2: d² = e^T P_ekf^-1 e per pose, e = log(T_isam2^-1 T_ekf), with iSAM2's online estimate "
-    "(each pose right after its own frame); χ²(6) has median 5.35 and 95th percentile 12.59. "
-    "Landmarks: d² with the EKF's 3×3 covariance; d² ≤ 9 is expected for 97.1% under χ²(3).",
+    "(each pose right after its own frame). For a consistent EKF against an efficient smoother on the same data, d² lies "
+    "stochastically below χ²(6) (the difference has covariance P_ekf − P_sm): median at most 5.35, 95th percentile at most 12.59. "
+    "Landmarks: d² with the EKF's 3×3 covariance, below χ²(3): d² ≤ 9 for at least 97.1%.",
     "Runtime per frame is wall time of one `process` call (perf_counter); peak RSS is that of the backend's own process.",
 ]
 

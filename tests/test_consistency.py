@@ -8,9 +8,9 @@ reference the EKF should match. The fixed drive keeps its landmarks within 20 m,
 close to Gaussian (at 60 m, 1 px of disparity noise is ~16% of depth; the Monte Carlo measures that).
 
 The EKF linearisations that keep the global transform unobservable (first-estimates Jacobians and the
-invariant error) must pass every check on both drives. The course's standard EKF passes the tail, map
-and trajectory checks but not the median: it gains information along the unobservable directions (the
-known EKF-SLAM inconsistency), and the median check is what catches it.
+invariant error) must pass every check on both drives. The course's standard EKF gains information
+along the unobservable directions (the known EKF-SLAM inconsistency): its covariance falls below the
+smoother's, and the covariance checks are what catch it.
 """
 
 import dataclasses
@@ -83,14 +83,6 @@ def test_consistent_ekf_agrees_with_the_smoother(runs, linearisation, request):
     assert report.passed, str(report)
 
 
-@pytest.mark.parametrize("runs", ["fixed_runs", "kitti_runs"])
-def test_check_catches_the_standard_ekf_overconfidence(runs, request):
-    """The standard EKF's pose d2 median is above 1: the median check catches its known inconsistency."""
-    runs = request.getfixturevalue(runs)
-    report = consistency.compare(runs["standard"], runs["isam2"])
-    assert any("median" in f for f in report.failures), str(report)
-
-
 @pytest.mark.parametrize("linearisation", CONSISTENT)
 @pytest.mark.parametrize("runs", ["fixed_runs", "kitti_runs"])
 def test_a_2x_overconfident_ekf_fails_the_covariance_check(runs, linearisation, request):
@@ -125,9 +117,10 @@ def test_covariance_ratios_are_the_generalised_eigenvalues(fixed_runs):
     np.testing.assert_allclose(ratios[3], lam, rtol=1e-8)
 
 
-# A 10x shrunk covariance: the consistent EKFs' d2 sit far below the tail and map limits, so only their
-# median check trips; the standard EKF, nearer those limits, trips the tail and map checks it passes.
-SHRUNK_TRIPS = {"standard": ("95th percentile", "common landmarks"), "fej": ("median",), "invariant": ("median",)}
+# A 10x shrunk covariance trips the covariance checks of every linearisation, and the d2 tail and
+# map checks of the standard EKF, which sits nearer their limits.
+SHRUNK_TRIPS = {"standard": ("95th percentile", "common landmarks"), "fej": ("covariance is below", "landmark covariances"),
+                "invariant": ("covariance is below", "landmark covariances")}
 
 
 @pytest.mark.parametrize("linearisation", LINEARISATIONS)
