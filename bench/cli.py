@@ -219,6 +219,14 @@ def cmd_consistency(args) -> int:
     from bench import config, consistency
     from bench.files import StagedDir
 
+    single = {"--linearisation": args.linearisation is not None, "--truth": args.truth is not None,
+              "--feature-stride": args.feature_stride != 1, "--max-frames": args.max_frames is not None,
+              "--frame-range": args.frame_range is not None}
+    monte_carlo = {"--jobs": args.jobs != 1, "--landmark-range": args.landmark_range is not None}
+    unused = [flag for flag, given in (monte_carlo if args.runs is None else single).items() if given]
+    if unused:
+        raise DatasetError(f"{', '.join(unused)}: " + ("only with --runs (the Monte Carlo)" if args.runs is None
+                                                       else "not with --runs (the Monte Carlo runs every linearisation)"))
     if args.runs is None:
         return check_one(args)
     if args.data not in ("synthetic", "synthetic-small"):

@@ -34,7 +34,8 @@ D2_DOF = 6
 
 def bench_runs(cfg: config_mod.RunConfig) -> dict[str, tuple[str, config_mod.RunConfig]]:
     """Label -> (backend, config) of a bench: dead reckoning, the EKF as configured (the one compared with
-    iSAM2), iSAM2, and beside them the EKF of the other linearisation of the standard/invariant pair."""
+    iSAM2), iSAM2, and beside them the invariant EKF (``ekf_invariant``), or the standard one
+    (``ekf_standard``) when the configured EKF is the invariant one."""
     cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, mode="slam"))
     other = "standard" if cfg.ekf.linearisation == "invariant" else "invariant"
     return {"deadreckon": ("deadreckon", cfg), "ekf": ("ekf", cfg),
@@ -193,8 +194,9 @@ def main(args) -> int:
                 summary["datasets"][dataset.name]["calibration"] = fits[spec].summary()
                 (stage / dataset.name).mkdir(parents=True, exist_ok=True)
                 (stage / dataset.name / "noise.toml").write_text(calibrate.toml_text(fits[spec], [dataset.name]))
-            for r in res.values():
-                runner.write_files(stage / dataset.name, dataset, r, configs[spec])
+            runs = bench_runs(configs[spec])
+            for label, r in res.items():
+                runner.write_files(stage / dataset.name, dataset, r, runs[label][1])
             figs[dataset.name] = figures(stage, dataset, res, series)
         files.write_json(stage / "metrics.json", summary)
         (stage / "config.toml").write_text(config_mod.to_toml(cfg))

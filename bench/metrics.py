@@ -155,7 +155,9 @@ def truth_metrics(dataset, est) -> dict:
         return out
     out["rotation_error_deg_median"] = float(np.degrees(np.median(rotation_errors(poses[:, :3, :3], ref[:, :3, :3]))))
     if est.pose_cov is not None and dataset.gt_kind == "ground truth":
-        out["nees_mean"] = float(np.mean(pose_d2(poses, est.pose_cov[at], ref)))
+        has = np.all(np.isfinite(est.pose_cov[at]), axis=(1, 2))  # a smoother samples some frames only
+        if has.any():
+            out["nees_mean"] = float(np.mean(pose_d2(poses[has], est.pose_cov[at][has], ref[has])))
     if dataset.gt_landmarks is not None and len(est.landmark_ids):
         err = np.linalg.norm(est.landmarks - dataset.gt_landmarks[est.landmark_ids], axis=1)
         out["landmark_error_median_m"] = float(np.median(err))

@@ -457,6 +457,7 @@ class ISAM2Smoother(_GraphFrontEnd):
                     break
             # (a first failure naming no key is retried as a plain rebuild at the cached estimates)
             self._drop_degenerate_landmarks()
+            start -= self._factors[:start].count(None)  # the rebuild compacts the ledger
             try:
                 self._rebuild()
                 return

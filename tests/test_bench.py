@@ -40,6 +40,8 @@ def test_calibrated_bench_records_and_uses_the_fitted_noise(bench_dir):
     assert summary["calibrated"] and len(fit["process_noise"]) == 6 and fit["pixel_sigma"] > 0
     run = json.loads((bench_dir / "synthetic-small" / "isam2_run.json").read_text())
     assert run["config"]["noise"]["pixel_sigma"] == fit["pixel_sigma"]
+    other = json.loads((bench_dir / "synthetic-small" / "ekf_invariant_run.json").read_text())["config"]["ekf"]
+    assert other["linearisation"] == "invariant" and other["mode"] == "slam"  # each run records its own settings
     assert "Noise fitted from the data" in (bench_dir / "report.md").read_text()
     assert (bench_dir / "synthetic-small" / "noise.toml").is_file()
 

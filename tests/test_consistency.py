@@ -180,12 +180,15 @@ def test_monte_carlo_cli_rejects_a_bad_range(tmp_path, capsys):
 
 def test_consistency_cli_checks_any_dataset(tmp_path, capsys):
     """`vislam consistency DATA`: the checks with their limits and figures; exit 1 when one fails (the
-    standard EKF's overconfidence on the fixed-size small drive), 2 for a Monte Carlo on a file."""
+    standard EKF's overconfidence on 60 frames of the small drive), 0 when all pass (the invariant
+    EKF's), 2 for a Monte Carlo on a file or a Monte Carlo flag without --runs."""
     out = tmp_path / "c"
     code = main(["consistency", "synthetic-small", "--max-frames", "60", "--out", str(out)])
     text = capsys.readouterr().out
     summary = json.loads((out / "consistency.json").read_text())
-    assert code == (0 if summary["passed"] else 1) and "standard EKF vs iSAM2" in text
+    assert code == 1 and not summary["passed"] and "standard EKF vs iSAM2" in text
+    assert main(["consistency", "synthetic-small", "--max-frames", "60", "--linearisation", "invariant",
+                 "--out", str(tmp_path / "inv")]) == 0
     assert summary["limits"]["covariance_ratio_min"] == consistency.COVARIANCE_RATIO_MIN
     assert summary["covariance_ratio"] is not None
     for png in ("pose_d2.png", "covariance_ratio.png"):
@@ -193,3 +196,5 @@ def test_consistency_cli_checks_any_dataset(tmp_path, capsys):
     assert "1/√2" in (out / "report.md").read_text() and "data:image/png;base64," in (out / "report.html").read_text()
     assert tomllib.loads((out / "config.toml").read_text())["isam2"]["online_covariance_every"] == 3
     assert main(["consistency", str(out / "config.toml"), "--runs", "3", "--out", str(tmp_path / "x")]) == 2
+    assert main(["consistency", "synthetic-small", "--landmark-range", "20", "--out", str(tmp_path / "y")]) == 2
+    assert main(["consistency", "synthetic-small", "--runs", "3", "--linearisation", "fej", "--out", str(tmp_path / "z")]) == 2
