@@ -12,7 +12,7 @@ from bench.config import ConfigError, toml_value
 from bench.files import staged_file
 from core.datasets import Dataset
 from core.estimation import NoiseModel
-from smoothers.calibration import COMPONENTS, Calibration, CalibrationConfig, calibrate, window_count
+from smoothers.calibration import COMPONENTS, Calibration, CalibrationConfig, calibrate
 
 
 def settings(window: int | None = None, velocity_bias: bool = True) -> CalibrationConfig:
@@ -28,8 +28,13 @@ def settings(window: int | None = None, velocity_bias: bool = True) -> Calibrati
 def fit(loaded: list[Dataset], noise: NoiseModel, config: CalibrationConfig, progress: bool | None = None) -> Calibration:
     """The fit with a progress bar (window solves) on a terminal."""
     show = sys.stderr.isatty() if progress is None else progress
-    with tqdm(total=window_count(loaded, noise, config) * config.max_iterations, desc="calibrate", unit="window", disable=not show, leave=False) as bar:
-        return calibrate(loaded, noise, config, progress=bar.update)
+    with tqdm(desc="calibrate", unit="window", disable=not show, leave=False) as bar:
+        def solved(per_iteration: int) -> None:
+            if bar.total is None:
+                bar.total = per_iteration * config.max_iterations
+            bar.update(1)
+
+        return calibrate(loaded, noise, config, progress=solved)
 
 
 def describe(result: Calibration) -> str:

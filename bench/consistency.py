@@ -307,7 +307,7 @@ def write_check(out, name: str, report: ConsistencyReport, ekf: Estimate, smooth
         ax.semilogy(frames, ratios[:, 0], "o-", ms=3, color="tab:blue", label="smallest eigenvalue of (P_ekf, P_sm)")
         ax.semilogy(frames, ratios[:, -1], "o-", ms=3, color="tab:gray", label="largest")
     ax.axhline(1.0, color="black", lw=0.8)
-    ax.axhline(COVARIANCE_RATIO_MIN, color="tab:red", ls="--", label=f"limit 1/√2 (median frame)")
+    ax.axhline(COVARIANCE_RATIO_MIN, color="tab:red", ls="--", label="limit 1/√2 (median frame)")
     ax.set_xlabel("frame"), ax.set_ylabel("variance ratio"), ax.legend(fontsize=7)
     figs.append(("covariance_ratio.png", "Generalised eigenvalues of the EKF's pose covariance against the smoother's "
                                          "online marginal at the sampled frames: below 1, the EKF is more confident."))

@@ -212,9 +212,9 @@ class EKF:
         if new.any():
             self._initialise(k, ids[new], z[new], status[new] == _RETIRED)
         if self._last_sightings is not None:
-            self._retire(self._active[self._last_sightings[self._active] <= k])
+            self._retire(self._last_sightings[self._active] <= k)
         elif self.config.retire_after is not None:
-            self._retire(self._active[self._last_seen[self._active] <= k - self.config.retire_after])
+            self._retire(self._last_seen[self._active] <= k - self.config.retire_after)
         return nis, dof
 
     def _update(self, ids: np.ndarray, z: np.ndarray) -> tuple[float, int, np.ndarray]:
@@ -297,11 +297,10 @@ class EKF:
         self.stats["landmarks_reinitialised"] += int(np.count_nonzero(again))
         self.stats["landmarks_initialised"] += int(np.count_nonzero(~again))
 
-    def _retire(self, gone: np.ndarray) -> None:
-        """Marginalise the active landmarks ``gone``: drop their rows and columns."""
-        if not len(gone):
+    def _retire(self, old: np.ndarray) -> None:
+        """Marginalise the active landmarks where ``old`` (a mask over them): drop their rows and columns."""
+        if not old.any():
             return
-        old = np.isin(self._active, gone)
         gone, kept = self._active[old], self._active[~old]
         if self.config.mode == "slam":
             self._cov[gone] = self._landmark_blocks(gone)

@@ -120,11 +120,6 @@ class _Window:
     values: gtsam.Values | None = None  # the last solution (warm start)
 
 
-def window_count(datasets: list[Dataset], noise: NoiseModel, config: CalibrationConfig) -> int:
-    """How many window solves one iteration of :func:`calibrate` makes (for a progress bar)."""
-    return sum(len(_windows(ds, noise, config.window)) for ds in datasets)
-
-
 def _windows(dataset: Dataset, noise: NoiseModel, length: int) -> list[_Window]:
     """Windows of ``length`` frames (the last one absorbs a short remainder) with their usable rows:
     valid (disparity/depth gates), one per landmark and frame, landmarks seen at least twice."""
@@ -268,7 +263,7 @@ def _solve_windows(windows: list[_Window], noise: NoiseModel, config: Calibratio
             failed += 1
             w.values = None
         if progress is not None:
-            progress(1)
+            progress(len(windows))
     if not parts:
         return None, failed
     return _Residuals(*(np.concatenate(arrays) for arrays in zip(*parts))), failed
@@ -277,7 +272,8 @@ def _solve_windows(windows: list[_Window], noise: NoiseModel, config: Calibratio
 def calibrate(datasets: list[Dataset], noise: NoiseModel = NoiseModel(), config: CalibrationConfig = CalibrationConfig(),
               progress=None) -> Calibration:
     """Fit ``process_noise``, ``pixel_sigma`` and ``velocity_bias`` of ``noise`` to the datasets, pooled
-    (module docstring). ``progress``: a callable taking the number of windows solved, or None."""
+    (module docstring). ``progress``: None, or a callable told ``progress(windows_per_iteration)`` after
+    each window solve."""
     windows = [w for ds in datasets for w in _windows(ds, noise, config.window)]
     q = np.asarray(noise.process_noise, dtype=float).copy()
     pixel = float(noise.pixel_sigma)
