@@ -8,11 +8,11 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from bench.config import ConfigError, toml_value
-from bench.files import staged_file
-from core.datasets import Dataset
-from core.estimation import NoiseModel
-from smoothers.calibration import COMPONENTS, Calibration, CalibrationConfig, calibrate
+from vislam.bench.config import ConfigError, toml_value
+from vislam.bench.files import staged_file
+from vislam.core.datasets import Dataset
+from vislam.core.estimation import NoiseModel
+from vislam.smoothers.calibration import COMPONENTS, Calibration, CalibrationConfig, calibrate
 
 
 def settings(window: int | None = None, velocity_bias: bool = True) -> CalibrationConfig:

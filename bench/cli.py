@@ -8,8 +8,8 @@ import logging
 import sys
 from pathlib import Path
 
-from core.datasets import BUILTINS, LAYOUTS, DatasetError
-from filters.ekf import LINEARISATIONS
+from vislam.core.datasets import BUILTINS, LAYOUTS, DatasetError
+from vislam.filters.ekf import LINEARISATIONS
 
 EXIT_USER_ERROR = 2
 
@@ -107,8 +107,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cmd_datasets(args) -> int:
-    from core import datasets
-    from core.extrinsic_check import check_extrinsic
+    from vislam.core import datasets
+    from vislam.core.extrinsic_check import check_extrinsic
 
     if args.check is None:
         print("built-in datasets:")
@@ -127,8 +127,8 @@ def cmd_datasets(args) -> int:
 
 
 def cmd_synth(args) -> int:
-    from core.datasets import synthetic
-    from bench.files import staged_file
+    from vislam.core.datasets import synthetic
+    from vislam.bench.files import staged_file
 
     if args.preset not in synthetic.PRESETS:
         raise DatasetError(f"unknown synthetic preset '{args.preset}' (presets: {', '.join(synthetic.PRESETS)})")
@@ -152,7 +152,7 @@ def cmd_synth(args) -> int:
 
 
 def cmd_dump_config(args) -> int:
-    from bench import config
+    from vislam.bench import config
 
     print(config.to_toml(config.from_args(args)), end="")
     return 0
@@ -161,7 +161,7 @@ def cmd_dump_config(args) -> int:
 def cmd_run(args) -> int:
     import numpy as np
 
-    from bench import config, metrics, runner
+    from vislam.bench import config, metrics, runner
 
     cfg = config.from_args(args)
     cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, mode=args.mode))
@@ -181,13 +181,13 @@ def cmd_run(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from bench import harness
+    from vislam.bench import harness
 
     return harness.main(args)
 
 
 def cmd_calibrate(args) -> int:
-    from bench import calibrate, config, runner
+    from vislam.bench import calibrate, config, runner
 
     cfg = config.from_args(args)
     if args.truth is not None:
@@ -202,8 +202,8 @@ def cmd_calibrate(args) -> int:
 
 def check_one(args) -> int:
     """`vislam consistency DATA`: exit 0 when every check passes, 1 when one fails."""
-    from bench import config, consistency, runner
-    from bench.files import StagedDir
+    from vislam.bench import config, consistency, runner
+    from vislam.bench.files import StagedDir
 
     cfg = config.from_args(args)
     dataset = runner.load_selected(args.data, args)
@@ -216,8 +216,8 @@ def check_one(args) -> int:
 
 
 def cmd_consistency(args) -> int:
-    from bench import config, consistency
-    from bench.files import StagedDir
+    from vislam.bench import config, consistency
+    from vislam.bench.files import StagedDir
 
     single = {"--linearisation": args.linearisation is not None, "--truth": args.truth is not None,
               "--feature-stride": args.feature_stride != 1, "--max-frames": args.max_frames is not None,

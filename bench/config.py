@@ -1,7 +1,7 @@
 """The resolved configuration of a run: frozen dataclasses, then a TOML file, then CLI flags.
 
-Sections: ``[noise]`` (`core.estimation.NoiseModel`, shared by every backend), ``[ekf]``
-(`filters.ekf.EKFConfig`) and ``[isam2]`` (`smoothers.isam2.ISAM2Config`). Every run writes the
+Sections: ``[noise]`` (`vislam.core.estimation.NoiseModel`, shared by every backend), ``[ekf]``
+(`vislam.filters.ekf.EKFConfig`) and ``[isam2]`` (`smoothers.isam2.ISAM2Config`). Every run writes the
 resolved config beside its results.
 """
 
@@ -12,10 +12,10 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from core.datasets import DatasetError
-from core.estimation import NoiseModel
-from filters.ekf import EKFConfig
-from smoothers.isam2 import ISAM2Config
+from vislam.core.datasets import DatasetError
+from vislam.core.estimation import NoiseModel
+from vislam.filters.ekf import EKFConfig
+from vislam.smoothers.isam2 import ISAM2Config
 
 
 class ConfigError(DatasetError):

@@ -32,9 +32,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bench import metrics
-from core import chi2
-from core.estimation import Estimate
+from vislam.bench import metrics
+from vislam.core import chi2
+from vislam.core.estimation import Estimate
 
 D2_MEDIAN_MAX = round(chi2.quantile(0.5, 6), 2)  # 5.35: d2 is stochastically below chi2(6) (module docstring)
 D2_P95_MAX = round(chi2.quantile(0.95, 6), 2)  # 12.59
@@ -153,7 +153,7 @@ def compare(ekf: Estimate, smoother: Estimate) -> ConsistencyReport:
 def matched_drive(noise, seed: int, frames: int | None = None, landmark_range: float | None = None, outliers: float = 0.0):
     """A synthetic drive whose simulated noise is exactly the noise model (no bias): NEES should be chi2(6).
     ``landmark_range``: the generator's ``max_depth`` (landmarks are seen up to that depth; default 60 m)."""
-    from core.datasets import synthetic
+    from vislam.core.datasets import synthetic
 
     overrides = dict(pixel_sigma=noise.pixel_sigma, velocity_noise_density=tuple(np.sqrt(noise.process_noise)),
                      velocity_bias=(0.0,) * 6, outlier_fraction=outliers)
@@ -166,7 +166,7 @@ def matched_drive(noise, seed: int, frames: int | None = None, landmark_range: f
 
 def nees_run(args) -> dict[str, np.ndarray]:
     """One Monte Carlo run: pose NEES over time for each EKF linearisation (a process-pool task)."""
-    from bench import runner
+    from vislam.bench import runner
 
     seed, cfg, frames, variants, landmark_range = args
     dataset = matched_drive(cfg.noise, seed, frames, landmark_range)
@@ -204,7 +204,7 @@ def monte_carlo(cfg, runs: int, jobs: int = 1, frames: int | None = None, varian
 
 
 def _default_range() -> float:
-    from core.datasets import synthetic
+    from vislam.core.datasets import synthetic
 
     return synthetic.PRESETS["default"].max_depth
 
@@ -228,7 +228,7 @@ def write_report(out, mc: dict, cfg) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from bench import config, files, plots
+    from vislam.bench import config, files, plots
 
     lo, hi = mc["bounds"]
     fig, ax = plt.subplots(figsize=(7.5, 4))
@@ -271,7 +271,7 @@ def matched(cfg, num_frames: int):
 
 def check(dataset, cfg) -> tuple[ConsistencyReport, Estimate, Estimate]:
     """The EKF of ``cfg.ekf.linearisation`` against iSAM2 on ``dataset``, in the `matched` configuration."""
-    from bench import runner
+    from vislam.bench import runner
 
     run_cfg = matched(cfg, dataset.num_frames)
     ekf = runner.run(dataset, "ekf", run_cfg).estimate
@@ -290,7 +290,7 @@ def write_check(out, name: str, report: ConsistencyReport, ekf: Estimate, smooth
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from bench import config, files
+    from vislam.bench import config, files
 
     diff = metrics.ekf_vs_smoother(ekf, smoother)
     frames, ratios = covariance_ratios(ekf, smoother)

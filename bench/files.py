@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from core import se3
-from core.datasets import DatasetError
+from vislam.core import se3
+from vislam.core.datasets import DatasetError
 
 
 def write_tum(path: Path, timestamps: np.ndarray, world_T_imu: np.ndarray) -> None:

@@ -21,10 +21,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from bench import config as config_mod  # noqa: E402
-from bench import calibrate, files, metrics, plots, report, runner  # noqa: E402
-from core import chi2, datasets  # noqa: E402
-from core.datasets import Dataset  # noqa: E402
+from vislam.bench import config as config_mod  # noqa: E402
+from vislam.bench import calibrate, files, metrics, plots, report, runner  # noqa: E402
+from vislam.core import chi2, datasets  # noqa: E402
+from vislam.core.datasets import Dataset  # noqa: E402
 
 # The built-in default, with a feature stride each: kitti00-vo keeps ~1,300 landmarks in view, where
 # the EKF's joint covariance costs ~1 s per frame (113 s in all); every 3rd id keeps it to seconds.

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core import se3
+from vislam.core import se3
 
 
 def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -120,7 +120,7 @@ class Differences:
 
 
 def ekf_vs_smoother(ekf, smoother) -> Differences:
-    """`Differences` of two `core.estimation.Estimate` on the same frames (the EKF's with covariances)."""
+    """`Differences` of two `vislam.core.estimation.Estimate` on the same frames (the EKF's with covariances)."""
     common, ie, js = common_landmarks(ekf.landmark_ids, smoother.landmark_ids)
     return Differences(
         pose_d2=pose_d2(ekf.world_T_imu, ekf.pose_cov, smoother.world_T_imu),

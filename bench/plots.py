@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from bench import metrics
-from core import se3
+from vislam.bench import metrics
+from vislam.core import se3
 
 COLOURS = {"ground truth": "black", "reference": "black", "deadreckon": "tab:gray", "ekf": "tab:blue", "ekf_invariant": "tab:cyan", "ekf_standard": "tab:cyan",
            "isam2": "tab:orange", "isam2 smoothed": "tab:red"}

@@ -15,14 +15,14 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from bench import files
-from bench.config import RunConfig, as_dict, to_toml
-from core import datasets
-from core.datasets import Dataset
-from core.estimation import Estimate, frames
-from filters.ekf import EKF
-from filters.prediction import DeadReckoning
-from smoothers.isam2 import BatchSmoother, ISAM2Smoother
+from vislam.bench import files
+from vislam.bench.config import RunConfig, as_dict, to_toml
+from vislam.core import datasets
+from vislam.core.datasets import Dataset
+from vislam.core.estimation import Estimate, frames
+from vislam.filters.ekf import EKF
+from vislam.filters.prediction import DeadReckoning
+from vislam.smoothers.isam2 import BatchSmoother, ISAM2Smoother
 
 log = logging.getLogger("vislam")
 
@@ -48,7 +48,7 @@ class RunResult:
 
 
 def load_selected(spec, args, feature_stride: int | None = None, find_truth: bool = True):
-    """A dataset with the selection flags of ``args`` applied (and its truth, see `core.datasets.load`)."""
+    """A dataset with the selection flags of ``args`` applied (and its truth, see `vislam.core.datasets.load`)."""
     return datasets.load(spec, feature_stride=args.feature_stride if feature_stride is None else feature_stride,
                          max_frames=args.max_frames, frame_range=args.frame_range, truth=getattr(args, "truth", None),
                          find_truth=find_truth)

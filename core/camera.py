@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core import se3
+from vislam.core import se3
 
 
 @dataclass(frozen=True)

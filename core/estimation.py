@@ -12,8 +12,8 @@ from typing import Iterator, Protocol
 
 import numpy as np
 
-from core import se3
-from core.datasets.base import Dataset
+from vislam.core import se3
+from vislam.core.datasets.base import Dataset
 
 
 @dataclass(frozen=True)

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core import se3
-from core.datasets.base import Dataset
+from vislam.core import se3
+from vislam.core.datasets.base import Dataset
 
 MIN_POINTS = 8
 MAX_DEPTH = 60.0

@@ -1,9 +1,9 @@
 """The SE(3) EKF of the course write-ups: dead reckoning, landmark mapping and full visual-inertial SLAM.
 
-Prediction (:func:`filters.prediction.motion`): ``mu <- mu exp(tau u^)``, ``Sigma_pose <- A Sigma_pose A^T + W``
+Prediction (:func:`vislam.filters.prediction.motion`): ``mu <- mu exp(tau u^)``, ``Sigma_pose <- A Sigma_pose A^T + W``
 and ``Sigma_{pose,m} <- A Sigma_{pose,m}`` with ``A = exp(-tau ad(u))``; ``W = tau diag(process_noise)``
-(per second, :class:`core.estimation.NoiseModel`). Update with all accepted observations of a frame at
-once, ``z = M pi(cam_T_imu T^-1 m)`` (:mod:`filters.ekf_update`); the pose is corrected on the right,
+(per second, :class:`vislam.core.estimation.NoiseModel`). Update with all accepted observations of a frame at
+once, ``z = M pi(cam_T_imu T^-1 m)`` (:mod:`vislam.filters.ekf_update`); the pose is corrected on the right,
 ``mu <- mu exp((K r)_pose^)``, the landmarks additively (with the invariant error, below, the whole state
 is corrected on the left instead).
 
@@ -36,7 +36,7 @@ gains information along it (overconfidence). With FEJ:
 
 With ``landmark_init="constant"`` (``Hx = 0``) the landmark prior itself is information on G.
 
-Invariant error (``linearisation="invariant"``, SLAM only; :mod:`filters.invariant`): the error of the
+Invariant error (``linearisation="invariant"``, SLAM only; :mod:`vislam.filters.invariant`): the error of the
 whole state is taken on SE_{K+1}(3), ``X = exp(xi^) X_hat``. Its unobservable directions are constant
 and its error transition is the identity, so the nullspace holds with every Jacobian at the current
 estimate. ``P`` is then in the left-error coordinates (``[rho_p; phi]``, ``rho_j``); ``result()`` converts
@@ -49,12 +49,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core import chi2, se3
-from core.camera import StereoCamera
-from core.estimation import DelayedInitialisation, Estimate, Frame, NoiseModel, repeated_rows
-from filters import ekf_update as upd
-from filters import invariant
-from filters.prediction import motion
+from vislam.core import chi2, se3
+from vislam.core.camera import StereoCamera
+from vislam.core.estimation import DelayedInitialisation, Estimate, Frame, NoiseModel, repeated_rows
+from vislam.filters import ekf_update as upd
+from vislam.filters import invariant
+from vislam.filters.prediction import motion
 
 MODES = ("deadreckon", "mapping", "slam")
 LANDMARK_INITS = ("triangulation", "constant")
@@ -73,7 +73,7 @@ class EKFConfig:
     - ``mode``: ``"deadreckon"`` (prediction only), ``"mapping"`` (pose from the prediction, each
       landmark its own 3x3 covariance, updated independently) or ``"slam"`` (joint pose + landmarks).
     - ``landmark_init``: ``"triangulation"`` (stereo triangulation at the first valid sighting, or the one
-      :class:`core.estimation.DelayedInitialisation` picks, with covariance
+      :class:`vislam.core.estimation.DelayedInitialisation` picks, with covariance
       ``G R G^T + Hx Sigma_pose Hx^T`` and cross-covariance ``Hx Sigma_pose,.``; in mapping mode the pose is
       given, so only ``G R G^T``) or ``"constant"`` (``landmark_init_var I``, uncorrelated; course: 5e-3).
     - ``landmark_init_var``: m^2 per axis, used by ``"constant"`` only.
@@ -127,7 +127,7 @@ class EKF:
     """The filter as an `Estimator`: feed frames in order with :meth:`process`, read :meth:`result`.
 
     State: the pose ``mu`` with the joint covariance ``P`` (pose rows first, then 3 rows per active
-    landmark in the order of ``_active``; in the left-error coordinates of :mod:`filters.invariant` with
+    landmark in the order of ``_active``; in the left-error coordinates of :mod:`vislam.filters.invariant` with
     ``linearisation="invariant"``) in SLAM mode; the 6x6 pose covariance only otherwise.
     Landmark means (and, outside SLAM or once retired, their 3x3 covariances) live in arrays indexed
     by landmark id.

@@ -27,8 +27,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from core import se3
-from core.camera import StereoCamera
+from vislam.core import se3
+from vislam.core.camera import StereoCamera
 
 
 def pose_from_right(world_T_imu: np.ndarray, cov_right: np.ndarray) -> np.ndarray:

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from core import se3
-from core.estimation import Estimate, Frame, NoiseModel, motion_increment
+from vislam.core import se3
+from vislam.core.estimation import Estimate, Frame, NoiseModel, motion_increment
 
 
 def motion(mu: np.ndarray, u: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:

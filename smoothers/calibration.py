@@ -1,7 +1,7 @@
 """The noise model fitted from the data alone: variance-component estimation over windowed smoother solves.
 
 The drive is cut into windows of ``CalibrationConfig.window`` frames. Each window is the smoother's
-own graph (:mod:`smoothers.graph`): a Pose3 per frame, a ``BetweenFactorPose3`` per step with
+own graph (:mod:`vislam.smoothers.graph`): a Pose3 per frame, a ``BetweenFactorPose3`` per step with
 ``W(tau) = tau diag(q)`` and a ``GenericStereoFactor3D`` per valid observation of a landmark seen at
 least twice in it (Huber on the stereo residual), its first pose held by a tight prior (the gauge).
 Each window is solved by Levenberg-Marquardt and linearised at its solution: whitened Jacobian
@@ -42,10 +42,10 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from core.datasets.base import Dataset
-from core.estimation import NoiseModel, motion_increment, repeated_rows
-from smoothers import graph as G
-from smoothers.graph import L, X
+from vislam.core.datasets.base import Dataset
+from vislam.core.estimation import NoiseModel, motion_increment, repeated_rows
+from vislam.smoothers import graph as G
+from vislam.smoothers.graph import L, X
 
 MAD_TO_SIGMA = 1.4826  # sigma of a Gaussian / its median absolute deviation
 _GAUGE_SIGMA = 1e-6  # the prior holding each window's first pose

@@ -6,7 +6,7 @@ Keys: ``X(k)`` is the Pose3 ``world_T_imu`` of frame ``k``; ``L(id)`` is the Poi
 Noise models are the EKF's, converted once:
 
 - prior on ``X(0)``: ``noise.prior_covariance`` (ours, ``[dp; dtheta]``) reordered by
-  :func:`core.se3.covariance_to_gtsam` into GTSAM's ``[dtheta; dp]``;
+  :func:`vislam.core.se3.covariance_to_gtsam` into GTSAM's ``[dtheta; dp]``;
 - ``BetweenFactorPose3(X(k-1), X(k), Exp(tau u))`` with ``W(tau) = tau diag(process_noise)`` reordered
   the same way. GTSAM's Pose3 retract is right-multiplicative (``T exp(xi)``), like the EKF's
   perturbation ``T = mu exp(dxi^)``, so the reordering is the whole conversion;
@@ -22,9 +22,9 @@ import re
 import gtsam
 import numpy as np
 
-from core import se3
-from core.camera import StereoCamera
-from core.estimation import NoiseModel, motion_increment
+from vislam.core import se3
+from vislam.core.camera import StereoCamera
+from vislam.core.estimation import NoiseModel, motion_increment
 
 _POSE_CHR, _LANDMARK_CHR = "x", "l"
 _MIN_TAU = 1e-6  # s; a zero time step would make W singular

@@ -1,7 +1,7 @@
 """GTSAM iSAM2 smoother over the EKF's landmarks, and the batch reference solve.
 
 Both smoothers consume the same `Frame` stream as the EKF and build the same graph (see
-:mod:`smoothers.graph`): a Pose3 ``X(k) = world_T_imu`` per frame, a prior on ``X(0)``, one
+:mod:`vislam.smoothers.graph`): a Pose3 ``X(k) = world_T_imu`` per frame, a prior on ``X(0)``, one
 ``BetweenFactorPose3`` per step with the EKF's ``W(tau)``, and one ``GenericStereoFactor3D`` per
 accepted stereo observation of landmark ``L(id)``.
 
@@ -10,7 +10,7 @@ landmark already in the graph, a predicted-reprojection check at the predicted p
 (the point must lie in front of the camera and its reprojection error must pass a chi-square test,
 ``ISAM2Config.reprojection_probability``). A new landmark is triangulated from the predicted pose of
 its first accepted sighting (with ``NoiseModel.init_max_depth``, the EKF's rule of
-:class:`core.estimation.DelayedInitialisation` picks that sighting).
+:class:`vislam.core.estimation.DelayedInitialisation` picks that sighting).
 
 The iSAM2 smoother never aborts: GTSAM raises ``RuntimeError`` for indeterminate systems (and, with
 ``throwCheirality``, for points behind the camera), and a failed ``update`` leaves the ISAM2 object
@@ -31,11 +31,11 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from core import chi2, se3
-from core.camera import StereoCamera
-from core.estimation import DelayedInitialisation, Estimate, Frame, NoiseModel, motion_increment, repeated_rows
-from smoothers import graph as G
-from smoothers.graph import L, X
+from vislam.core import chi2, se3
+from vislam.core.camera import StereoCamera
+from vislam.core.estimation import DelayedInitialisation, Estimate, Frame, NoiseModel, motion_increment, repeated_rows
+from vislam.smoothers import graph as G
+from vislam.smoothers.graph import L, X
 
 _COUNTERS = (
     "frames",

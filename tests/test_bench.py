@@ -6,9 +6,9 @@ import re
 import numpy as np
 import pytest
 
-from bench import files, metrics
-from bench.cli import main
-from core import datasets
+from vislam.bench import files, metrics
+from vislam.bench.cli import main
+from vislam.core import datasets
 
 KEYS_BACKEND = {"runtime_s", "frame_ms", "peak_rss_mb", "ate_m", "rpe_m", "landmarks"}
 KEYS_COMPARISON = {"traj_rmse_m", "traj_max_m", "landmark_median_m", "landmark_within_3sigma", "d2_median"}

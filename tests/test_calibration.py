@@ -5,11 +5,11 @@ import gtsam
 import numpy as np
 import pytest
 
-from bench.cli import main
-from core.datasets import synthetic
-from core.estimation import NoiseModel
-from smoothers.calibration import CalibrationConfig, _leverages, calibrate, robust_scale
-from smoothers.graph import L, X
+from vislam.bench.cli import main
+from vislam.core.datasets import synthetic
+from vislam.core.estimation import NoiseModel
+from vislam.smoothers.calibration import CalibrationConfig, _leverages, calibrate, robust_scale
+from vislam.smoothers.graph import L, X
 
 
 def test_leverages_equal_the_dense_hat_matrix():
@@ -108,7 +108,7 @@ def test_every_backend_integrates_the_velocities_less_the_bias(backend):
     trajectory is the truth; without it, dead reckoning drifts (so the check can fail)."""
     import dataclasses
 
-    from bench import config, runner
+    from vislam.bench import config, runner
 
     cfg = synthetic.preset("small", frames=60, pixel_sigma=0.0, velocity_noise_density=(0.0,) * 6, velocity_bias=BIAS)
     drive = synthetic.generate(cfg)

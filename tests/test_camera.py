@@ -3,8 +3,8 @@
 import gtsam
 import numpy as np
 
-from core import se3
-from core.datasets.synthetic import kitti_camera
+from vislam.core import se3
+from vislam.core.datasets.synthetic import kitti_camera
 
 rng = np.random.default_rng(3)
 camera = kitti_camera()

@@ -4,7 +4,7 @@ import itertools
 
 import pytest
 
-from core import chi2
+from vislam.core import chi2
 
 
 def test_quantiles_match_scipy():

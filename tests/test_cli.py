@@ -8,10 +8,10 @@ import gtsam
 import numpy as np
 import pytest
 
-from bench import files
-from bench.cli import main
+from vislam.bench import files
+from vislam.bench.cli import main
 from conftest import real_file
-from core import datasets
+from vislam.core import datasets
 from test_datasets import course_arrays
 
 
@@ -115,7 +115,7 @@ def test_bad_input_is_one_line_exit_2_and_nothing_written(tmp_path, capsys, smal
 
 
 def test_console_entry_point_has_no_traceback(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "bench.cli", "run", str(tmp_path / "missing.npz"),
+    proc = subprocess.run([sys.executable, "-m", "vislam.bench.cli", "run", str(tmp_path / "missing.npz"),
                            "--backend", "ekf", "--out", str(tmp_path / "o")], capture_output=True, text=True)
     assert proc.returncode == 2
     assert proc.stderr.strip().startswith("vislam: error:") and "Traceback" not in proc.stderr

@@ -21,13 +21,13 @@ from unittest import mock
 import numpy as np
 import pytest
 
-from bench import config, consistency, runner
-from bench.cli import main
-from core import datasets
-from core.camera import StereoCamera
-from core.datasets import synthetic
-from filters import invariant
-from filters.ekf import LINEARISATIONS
+from vislam.bench import config, consistency, runner
+from vislam.bench.cli import main
+from vislam.core import datasets
+from vislam.core.camera import StereoCamera
+from vislam.core.datasets import synthetic
+from vislam.filters import invariant
+from vislam.filters.ekf import LINEARISATIONS
 
 CONSISTENT = ("fej", "invariant")
 

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from conftest import real_file
-from core import datasets, se3
-from core.datasets import DatasetError, course2021, course2025, npzio, synthetic
-from core.extrinsic_check import check_extrinsic
+from vislam.core import datasets, se3
+from vislam.core.datasets import DatasetError, course2021, course2025, npzio, synthetic
+from vislam.core.extrinsic_check import check_extrinsic
 
 REAL = {  # name: (frames, features) from ../shared/data/README.md
     "0020.npz": (1104, 260), "0022.npz": (800, 3220), "0027.npz": (1106, 3950), "03.npz": (1010, 5105),

@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 from conftest import expm
 
-from core import se3
-from core.datasets import synthetic
-from core.estimation import Frame, NoiseModel, frames
-from filters import ekf_update as upd
-from filters import invariant
-from filters.ekf import EKF, EKFConfig
-from filters.prediction import DeadReckoning, motion
+from vislam.core import se3
+from vislam.core.datasets import synthetic
+from vislam.core.estimation import Frame, NoiseModel, frames
+from vislam.filters import ekf_update as upd
+from vislam.filters import invariant
+from vislam.filters.ekf import EKF, EKFConfig
+from vislam.filters.prediction import DeadReckoning, motion
 
 camera = synthetic.kitti_camera()
 
@@ -633,7 +633,7 @@ def test_invariant_outputs_equal_the_standard_filter_where_both_are_exact():
 
 
 def test_delayed_initialisation_waits_for_the_sighting_after_a_near_one():
-    from core.estimation import DelayedInitialisation
+    from vislam.core.estimation import DelayedInitialisation
 
     rule = DelayedInitialisation(camera, init_max_depth=20.0)
     at = lambda depth: camera.project_camera(np.array([[1.0, 0.5, depth]]))  # noqa: E731
@@ -648,7 +648,7 @@ def test_delayed_initialisation_waits_for_the_sighting_after_a_near_one():
 
 def test_delayed_initialisation_removes_the_selection_bias():
     """Sightings of a point at 20 m, 1 px noise: the first to triangulate within 20 m is biased near; the next is not."""
-    from core.estimation import DelayedInitialisation
+    from vislam.core.estimation import DelayedInitialisation
 
     rng = np.random.default_rng(0)
     truth = camera.project_camera(np.array([0.5, 0.2, 20.0]))

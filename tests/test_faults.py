@@ -6,9 +6,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from bench import config, metrics, runner
-from core.datasets import Observations, synthetic
-from filters.ekf import LINEARISATIONS
+from vislam.bench import config, metrics, runner
+from vislam.core.datasets import Observations, synthetic
+from vislam.filters.ekf import LINEARISATIONS
 
 CFG = config.load()
 # the EKF under every linearisation, and the smoother

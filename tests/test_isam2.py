@@ -6,12 +6,12 @@ import gtsam
 import numpy as np
 import pytest
 
-from core import se3
-from core.datasets import synthetic
-from core.estimation import Frame, NoiseModel, frames
-from filters.prediction import DeadReckoning, motion
-from smoothers import graph as G
-from smoothers.isam2 import BatchSmoother, ISAM2Config, ISAM2Smoother
+from vislam.core import se3
+from vislam.core.datasets import synthetic
+from vislam.core.estimation import Frame, NoiseModel, frames
+from vislam.filters.prediction import DeadReckoning, motion
+from vislam.smoothers import graph as G
+from vislam.smoothers.isam2 import BatchSmoother, ISAM2Config, ISAM2Smoother
 
 RNG = np.random.default_rng(7)
 
@@ -292,7 +292,7 @@ def test_fixed_lag_bounds_the_graph(small_drive):
 def test_duplicates_and_delayed_initialisation_match_the_ekf():
     """A handmade stream: both backends use a landmark's first valid row of a frame, and initialise it
     from the sighting after one within ``init_max_depth`` (20 m)."""
-    from filters.ekf import EKF, EKFConfig
+    from vislam.filters.ekf import EKF, EKFConfig
 
     cam = synthetic.kitti_camera()
     at = lambda depth, x: cam.project_camera(np.array([x, 0.2, depth]))  # noqa: E731

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from bench import metrics
-from core import se3
+from vislam.bench import metrics
+from vislam.core import se3
 
 rng = np.random.default_rng(11)
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from conftest import expm
 
-from core import se3
+from vislam.core import se3
 
 rng = np.random.default_rng(7)
 

@@ -4,13 +4,13 @@ and one-line errors for bad files."""
 import numpy as np
 import pytest
 
-from bench import files, metrics
-from bench.cli import main
+from vislam.bench import files, metrics
+from vislam.bench.cli import main
 from conftest import real_file
-from core import se3
-from core.datasets import DatasetError, load, synthetic
-from core.datasets.truth import attach
-from core.estimation import Estimate
+from vislam.core import se3
+from vislam.core.datasets import DatasetError, load, synthetic
+from vislam.core.datasets.truth import attach
+from vislam.core.estimation import Estimate
 
 
 def kitti_lines(dataset, poses) -> str:
@@ -78,7 +78,7 @@ def test_truth_metrics_use_the_frames_the_truth_covers(tmp_path, small_drive):
 def test_a_frame_range_scores_in_the_world_of_its_first_frame(noise_free_drive):
     """Dead reckoning of exact velocities from frame 30 on starts at the identity and is the truth:
     unaligned, its poses and the re-expressed truth agree (NEES, rotation error ~0)."""
-    from bench import config, runner
+    from vislam.bench import config, runner
 
     ranged = noise_free_drive.select(frame_range=(30, 90))
     est = runner.run(ranged, "deadreckon", config.RunConfig(), progress=False).estimate

@@ -9,9 +9,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable
 
-from core.datasets import course2019, course2021, course2025, kitti_vo, synthetic, truth as truth_files
-from core.datasets.base import Dataset, DatasetError, Observations
-from core.datasets.sources import DictSource, NpzSource
+from vislam.core.datasets import course2019, course2021, course2025, kitti_vo, synthetic, truth as truth_files
+from vislam.core.datasets.base import Dataset, DatasetError, Observations
+from vislam.core.datasets.sources import DictSource, NpzSource
 
 # File layouts, by the release they come from. Each module has RELEASE, SIGNATURE (its required keys) and load(source).
 LAYOUTS = {
@@ -48,7 +48,7 @@ def load(spec: str | Path, feature_stride: int = 1, max_frames: int | None = Non
          frame_range: tuple[int, int] | None = None, truth: str | Path | None = None, find_truth: bool = True) -> Dataset:
     """Load a built-in dataset by name or a file of any supported layout, then select frames/features.
 
-    Ground truth: the pose file ``truth`` (KITTI or TUM, :mod:`core.datasets.truth`) if given, else
+    Ground truth: the pose file ``truth`` (KITTI or TUM, :mod:`vislam.core.datasets.truth`) if given, else
     ``<stem>_gt_poses.txt`` beside a data file if it exists (and ``find_truth``), else whatever the
     file itself carries.
     """

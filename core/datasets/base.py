@@ -6,7 +6,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from core.camera import StereoCamera
+from vislam.core.camera import StereoCamera
 
 
 class DatasetError(ValueError):

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from core.datasets.base import Dataset, check_rigid
-from core.datasets.course_common import load_course_npz
+from vislam.core.datasets.base import Dataset, check_rigid
+from vislam.core.datasets.course_common import load_course_npz
 
 RELEASE = "2019/2020"
 SIGNATURE = frozenset({"time_stamps", "features", "linear_velocity", "rotational_velocity", "K", "b", "cam_T_imu"})

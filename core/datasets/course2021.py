@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from core import se3
-from core.datasets.base import Dataset, check_rigid
-from core.datasets.course_common import load_course_npz
+from vislam.core import se3
+from vislam.core.datasets.base import Dataset, check_rigid
+from vislam.core.datasets.course_common import load_course_npz
 
 RELEASE = "2021-24"
 SIGNATURE = frozenset({"time_stamps", "features", "linear_velocity", "angular_velocity", "K", "b", "imu_T_cam"})

@@ -12,8 +12,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from core import se3
-from core.datasets.base import (Dataset, DatasetError, build, camera_from_K, check_rigid, ground_truth, require_shape,
+from vislam.core import se3
+from vislam.core.datasets.base import (Dataset, DatasetError, build, camera_from_K, check_rigid, ground_truth, require_shape,
                                 time_vector)
 
 RELEASE = "2025"

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.camera import StereoCamera
-from core.datasets.base import Dataset, build, camera_from_K, ground_truth, require_shape, time_vector
+from vislam.core.camera import StereoCamera
+from vislam.core.datasets.base import Dataset, build, camera_from_K, ground_truth, require_shape, time_vector
 
 
 def load_course_npz(source, release: str, angular_key: str, cam_T_imu: np.ndarray) -> Dataset:

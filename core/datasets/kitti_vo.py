@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from core import se3
-from core.camera import StereoCamera
-from core.datasets.base import Dataset, DatasetError, Observations, build, orthonormalised
+from vislam.core import se3
+from vislam.core.camera import StereoCamera
+from vislam.core.datasets.base import Dataset, DatasetError, Observations, build, orthonormalised
 
 RELEASE = "kitti00-vo"
 FRAME_RATE_HZ = 10.0

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.datasets.base import DatasetError, Observations
+from vislam.core.datasets.base import DatasetError, Observations
 
 _CHUNK_BYTES = 1 << 24  # 16 MiB of the features member at a time
 

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from core.datasets import npzio
-from core.datasets.base import DatasetError, Observations
+from vislam.core.datasets import npzio
+from vislam.core.datasets.base import DatasetError, Observations
 
 
 class NpzSource:

@@ -15,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from core import se3
-from core.camera import StereoCamera
-from core.datasets import npzio
-from core.datasets.base import Dataset, Observations, build
-from core.datasets.kitti_vo import KITTI_CAM_T_IMU
+from vislam.core import se3
+from vislam.core.camera import StereoCamera
+from vislam.core.datasets import npzio
+from vislam.core.datasets.base import Dataset, Observations, build
+from vislam.core.datasets.kitti_vo import KITTI_CAM_T_IMU
 
 RELEASE = "synthetic"
 

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from core import se3
-from core.datasets.base import Dataset, DatasetError
+from vislam.core import se3
+from vislam.core.datasets.base import Dataset, DatasetError
 
 SUFFIX = "_gt_poses.txt"  # <stem>_gt_poses.txt beside a data file is picked up automatically
 FORMATS = {12: "KITTI poses", 8: "TUM poses"}

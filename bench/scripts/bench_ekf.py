@@ -1,7 +1,7 @@
 """Benchmarks of the SE(3) EKF (not tests): a real file's wall time and peak RSS, synthetic accuracy.
 
-    python bench/bench_ekf.py real ../shared/data/03.npz [--noise course] [--threads 1] [--linearisation invariant]
-    python bench/bench_ekf.py synthetic [--seeds 0 1 2 3] [--linearisation fej]
+    python bench/scripts/bench_ekf.py real ../shared/data/03.npz [--noise course] [--threads 1] [--linearisation invariant]
+    python bench/scripts/bench_ekf.py synthetic [--seeds 0 1 2 3] [--linearisation fej]
 
 ``real`` runs full SLAM on every feature and prints one JSON line: load and filter wall time, peak
 RSS (``getrusage``, the whole process) and the filter's counters. ``synthetic`` runs dead reckoning,
@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -22,7 +21,7 @@ from pathlib import Path
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("what", choices=["real", "synthetic"])
-    parser.add_argument("path", nargs="?", default=str(Path(__file__).resolve().parents[2] / "shared/data/03.npz"))
+    parser.add_argument("path", nargs="?", default=str(Path(__file__).resolve().parents[3] / "shared/data/03.npz"))
     parser.add_argument("--noise", choices=["default", "course"], default="default")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3])
     parser.add_argument("--frames", type=int, default=400)
@@ -31,13 +30,12 @@ def main() -> None:
     parser.add_argument("--threads", default="1", help="BLAS threads (the matrices are small: threads only contend)")
     args = parser.parse_args()
     os.environ["OPENBLAS_NUM_THREADS"] = os.environ["OMP_NUM_THREADS"] = args.threads  # before numpy loads
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     (real if args.what == "real" else synthetic_runs)(args)
 
 
 def noise_model(name: str, linearisation: str = "standard"):
-    from core.estimation import NoiseModel
-    from filters.ekf import EKFConfig
+    from vislam.core.estimation import NoiseModel
+    from vislam.filters.ekf import EKFConfig
 
     if name == "course":  # write-up values: per step at 10 Hz -> per second x10; pixel variance 100
         return (NoiseModel(process_noise=(1.0, 0.1, 0.1, 1e-4, 1e-4, 1e-3), pixel_sigma=10.0, prior_sigma=(1e-3**0.5,) * 6),
@@ -46,8 +44,8 @@ def noise_model(name: str, linearisation: str = "standard"):
 
 
 def run(dataset, noise, config):
-    from core.estimation import frames
-    from filters.ekf import EKF
+    from vislam.core.estimation import frames
+    from vislam.filters.ekf import EKF
 
     ekf = EKF(dataset.camera, dataset.initial_world_T_imu, noise, config)
     for frame in frames(dataset):
@@ -60,7 +58,7 @@ def real(args) -> None:
 
     import numpy as np
 
-    from core import datasets
+    from vislam.core import datasets
 
     t0 = time.perf_counter()
     dataset = datasets.load(args.path)
@@ -81,8 +79,8 @@ def real(args) -> None:
 def synthetic_runs(args) -> None:
     import numpy as np
 
-    from core.datasets import synthetic
-    from filters.ekf import EKFConfig
+    from vislam.core.datasets import synthetic
+    from vislam.filters.ekf import EKFConfig
 
     noise, config = noise_model(args.noise, args.linearisation)
     for outliers in (0.0, 0.03):

@@ -1,6 +1,6 @@
 """Benchmarks of the iSAM2 backend (run by hand; the bench CLI is elsewhere).
 
-    python bench/bench_isam2.py [--quick] [--large]
+    python bench/scripts/bench_isam2.py [--quick] [--large]
 
 Each run is a fresh subprocess so that its peak RSS is its own. Prints one JSON line per run and a
 summary table: wall time, per-frame update median/p95/max, peak RSS, RSS growth per frame, counters,
@@ -14,17 +14,16 @@ import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DATA = ROOT.parent / "shared" / "data"
 
 _CHILD = r"""
 import json, resource, sys, time
 import numpy as np
-sys.path.insert(0, {root!r})
-from core.datasets import load, synthetic
-from core.estimation import NoiseModel, frames
-from filters.prediction import DeadReckoning
-from smoothers.isam2 import ISAM2Config, ISAM2Smoother
+from vislam.core.datasets import load, synthetic
+from vislam.core.estimation import NoiseModel, frames
+from vislam.filters.prediction import DeadReckoning
+from vislam.smoothers.isam2 import ISAM2Config, ISAM2Smoother
 
 spec = json.loads({spec!r})
 if spec["data"].startswith("synthetic:"):
@@ -71,7 +70,7 @@ print(json.dumps(out))
 
 
 def run(spec: dict) -> dict:
-    code = _CHILD.format(root=str(ROOT), spec=json.dumps(spec))
+    code = _CHILD.format(spec=json.dumps(spec))
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     if proc.returncode != 0:
         return {"data": spec["data"], "config": spec.get("config", {}), "error": proc.stderr.strip().splitlines()[-1:]}

@@ -2,7 +2,7 @@
 
 Writes the synthetic `large` preset once (a dense (4, M, T) float64 features member of ~1 GB,
 streamed), then loads it in a fresh process and reports wall time and peak RSS of that process, beside the\nbaseline of reading the dense array with ``np.load`` (also in a fresh process).
-Targets (issue 2): under 10 s and under 1.5 GB. Run: ``python bench/bench_load.py [--keep FILE]``.
+Targets (issue 2): under 10 s and under 1.5 GB. Run: ``python bench/scripts/bench_load.py [--keep FILE]``.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from pathlib import Path
 CHILD = """
 import json, resource, sys, time
 t0 = time.perf_counter()
-from core import datasets
+from vislam.core import datasets
 ds = datasets.load(sys.argv[1])
 print(json.dumps({"load_s": time.perf_counter() - t0, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                   **ds.statistics()}))
@@ -35,7 +35,7 @@ print(json.dumps({"load_s": time.perf_counter() - t0, "peak_rss_mb": resource.ge
 
 def measure(code: str, path: Path) -> dict:
     out = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, check=True,
-                         cwd=Path(__file__).resolve().parents[1])
+                         cwd=Path(__file__).resolve().parents[2])
     return json.loads(out.stdout)
 
 
@@ -43,7 +43,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--keep", type=Path, default=None, help="write/reuse the file here instead of a temp dir")
     args = parser.parse_args()
-    from core.datasets import synthetic
+    from vislam.core.datasets import synthetic
 
     with tempfile.TemporaryDirectory() as tmp:
         path = args.keep or Path(tmp) / "large.npz"
