@@ -8,7 +8,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from vislam.bench.config import ConfigError, toml_value
+from vislam.bench.config import toml_value
+from vislam.core.errors import ConfigError
 from vislam.bench.files import staged_file
 from vislam.core.datasets import Dataset
 from vislam.core.estimation import NoiseModel

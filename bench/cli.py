@@ -8,15 +8,34 @@ import logging
 import sys
 from pathlib import Path
 
-from vislam.core.datasets import BUILTINS, LAYOUTS, DatasetError
+from vislam.core.datasets import BUILTINS, LAYOUTS
+from vislam.core.errors import UsageError, VislamError
 from vislam.filters.ekf import LINEARISATIONS
 
 EXIT_USER_ERROR = 2
+BACKENDS = ("deadreckon", "ekf", "isam2", "batch")  # `vislam.bench.runner.BACKENDS`, without importing GTSAM to parse flags
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with every flag error on one line (``vislam run: error: ... (see vislam run --help)``), exit 2."""
+
+    def error(self, message: str):
+        self.exit(EXIT_USER_ERROR, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a number >= 1, got {value}")
+    return value
 
 
 def _selection(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--feature-stride", type=int, default=1, metavar="K", help="keep every K-th landmark id")
-    parser.add_argument("--max-frames", type=int, default=None, metavar="N", help="use at most N frames")
+    parser.add_argument("--feature-stride", type=positive_int, default=1, metavar="K", help="keep every K-th landmark id")
+    parser.add_argument("--max-frames", type=positive_int, default=None, metavar="N", help="use at most N frames")
     parser.add_argument("--frame-range", type=frame_range, default=None, metavar="START:STOP",
                         help="use frames START to STOP-1 (before --max-frames)")
     _truth(parser)
@@ -46,9 +65,10 @@ def _config(parser: argparse.ArgumentParser, linearisation: bool = True) -> None
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="vislam", description="Stereo visual-inertial SLAM: SE(3) EKF and GTSAM iSAM2.")
+    parser = Parser(prog="vislam", description="Stereo visual-inertial SLAM: SE(3) EKF and GTSAM iSAM2.")
     parser.add_argument("-v", "--verbose", action="store_true", help="log warnings and progress details")
     sub = parser.add_subparsers(dest="command", required=True)
+    parser.commands = sub.choices  # name -> its parser, for errors found after parsing
 
     p = sub.add_parser("datasets", help="list built-in datasets and layouts, or check a dataset")
     p.add_argument("--check", metavar="DATA", help="load DATA, print its statistics and the extrinsic self-check")
@@ -57,8 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("synth", help="write a synthetic drive with ground truth (2019/2020 layout)")
     p.add_argument("out", type=Path, metavar="OUT.npz")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--preset", default="default", help="small, default or large (the size of 10.npz)")
-    p.add_argument("--frames", type=int, default=None)
+    p.add_argument("--size", default="default", help="the generator's preset: small, default, biased or large (the size of 10.npz)")
+    p.add_argument("--frames", type=int, default=None, help="frames of the drive (at least 2)")
     p.add_argument("--outliers", type=float, default=None, metavar="FRACTION", help="fraction of outlier observations")
 
     p = sub.add_parser("dump-config", help="print the resolved configuration as TOML")
@@ -66,7 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="run one backend and write its trajectory, landmarks and run summary")
     p.add_argument("data", metavar="DATA", help="a dataset file or a built-in name")
-    p.add_argument("--backend", required=True, choices=["deadreckon", "ekf", "isam2", "batch"])
+    p.add_argument("--backend", required=True, choices=BACKENDS)
     p.add_argument("--mode", default="slam", choices=["slam", "mapping", "deadreckon"], help="EKF mode (sets ekf.mode)")
     p.add_argument("--marginals", action="store_true",
                    help="isam2/batch: landmark marginal covariances in the CSV (100+ ms per landmark)")
@@ -77,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="dead reckoning, EKF and iSAM2 on each dataset: metrics, figures, report")
     p.add_argument("data", nargs="*", metavar="DATA", help="dataset files or built-in names (default: synthetic kitti00-vo)")
     p.add_argument("--out", type=Path, default=None, metavar="DIR", help="default results/<timestamp> (+ results/latest)")
-    p.add_argument("--jobs", type=int, default=1, metavar="N", help="datasets run in N parallel processes")
+    p.add_argument("--jobs", type=positive_int, default=1, metavar="N", help="runs in N parallel processes")
     p.add_argument("--calibrate", action="store_true",
                    help="fit the [noise] section of each dataset from its own data first (as vislam calibrate)")
     _config(p)
@@ -86,7 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("calibrate", help="fit the [noise] section (process noise, pixel sigma) from the data alone")
     p.add_argument("data", nargs="+", metavar="DATA", help="dataset files or built-in names (pooled into one fit)")
     p.add_argument("--out", type=Path, required=True, metavar="FILE.toml", help="the fitted [noise] section, for --config")
-    p.add_argument("--window", type=int, default=None, metavar="N", help="frames per window solve")
+    p.add_argument("--window", type=positive_int, default=None, metavar="N", help="frames per window solve")
     p.add_argument("--no-velocity-bias", dest="velocity_bias", action="store_false",
                    help="do not fit a constant bias of the body velocities (fitted by default)")
     _config(p, linearisation=False)
@@ -96,14 +116,27 @@ def build_parser() -> argparse.ArgumentParser:
                                            "the Monte Carlo NEES over seeds of the synthetic generator")
     p.add_argument("data", nargs="?", default="synthetic", metavar="DATA",
                    help="a dataset file or built-in name (default synthetic); with --runs, synthetic or synthetic-small")
-    p.add_argument("--runs", type=int, default=None, metavar="N", help="Monte Carlo over N seeds (every linearisation)")
-    p.add_argument("--jobs", type=int, default=1, metavar="J")
+    p.add_argument("--runs", type=positive_int, default=None, metavar="N", help="Monte Carlo over N seeds (every linearisation)")
+    p.add_argument("--jobs", type=positive_int, default=1, metavar="J")
     p.add_argument("--landmark-range", type=float, default=None, metavar="M",
                    help="landmarks are seen up to M m (default 60, the built-in drive's)")
     p.add_argument("--out", type=Path, default=Path("results/consistency"), metavar="DIR")
     _config(p)
     _selection(p)
     return parser
+
+
+def run_config(args):
+    """The config the flags name: ``--preset``, then ``--config``, then ``--linearisation`` where the command has it."""
+    from vislam.bench import config
+
+    return config.resolve(args.config, args.preset, getattr(args, "linearisation", None))
+
+
+def selection(args):
+    from vislam.bench.runner import Selection
+
+    return Selection(args.feature_stride, args.max_frames, args.frame_range, args.truth)
 
 
 def cmd_datasets(args) -> int:
@@ -130,19 +163,19 @@ def cmd_synth(args) -> int:
     from vislam.core.datasets import synthetic
     from vislam.bench.files import staged_file
 
-    if args.preset not in synthetic.PRESETS:
-        raise DatasetError(f"unknown synthetic preset '{args.preset}' (presets: {', '.join(synthetic.PRESETS)})")
+    if args.size not in synthetic.PRESETS:
+        raise UsageError(f"--size: unknown synthetic preset '{args.size}' (presets: {', '.join(synthetic.PRESETS)})")
     overrides = {}
     if args.frames is not None:
         overrides["frames"] = args.frames
     if args.outliers is not None:
         overrides["outlier_fraction"] = args.outliers
     if args.out.suffix != ".npz":
-        raise DatasetError(f"output must end in .npz, got {args.out}")
+        raise UsageError(f"output must end in .npz, got {args.out}")
     try:
-        cfg = synthetic.preset(args.preset, seed=args.seed, **overrides)
+        cfg = synthetic.preset(args.size, seed=args.seed, **overrides)
     except ValueError as exc:
-        raise DatasetError(str(exc)) from None
+        raise UsageError(str(exc)) from None
     dataset = synthetic.generate(cfg, name=args.out.stem)
     with staged_file(args.out) as tmp:
         synthetic.save(dataset, tmp)
@@ -154,18 +187,18 @@ def cmd_synth(args) -> int:
 def cmd_dump_config(args) -> int:
     from vislam.bench import config
 
-    print(config.to_toml(config.from_args(args)), end="")
+    print(config.to_toml(run_config(args)), end="")
     return 0
 
 
 def cmd_run(args) -> int:
     import numpy as np
 
-    from vislam.bench import config, metrics, runner
+    from vislam.bench import metrics, runner
 
-    cfg = config.from_args(args)
+    cfg = run_config(args)
     cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, mode=args.mode))
-    dataset = runner.load_selected(args.data, args)
+    dataset = runner.load_selected(args.data, selection(args))
     marginal_ids = None
     if args.marginals and args.backend in ("isam2", "batch"):
         marginal_ids = np.unique(dataset.observations.landmark_ids)
@@ -181,18 +214,30 @@ def cmd_run(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from vislam.bench import harness
+    from vislam.bench import harness, report, runner
 
-    return harness.main(args)
+    if args.truth is not None and len(args.data) != 1:
+        raise UsageError("--truth names the truth of one dataset: give exactly one DATA with it")
+    if args.data:
+        loaded = [runner.load_selected(spec, selection(args)) for spec in args.data]
+    else:
+        loaded = harness.default_datasets(selection(args))
+    out = args.out or harness.default_out()
+    summary = harness.bench(loaded, run_config(args), out, args.jobs, args.calibrate, args.preset)
+    if args.out is None:
+        harness.link_latest(out)
+    print(report.console_table(summary))
+    print(f"report: {out / 'report.html'}")
+    return 0
 
 
 def cmd_calibrate(args) -> int:
-    from vislam.bench import calibrate, config, runner
+    from vislam.bench import calibrate, runner
 
-    cfg = config.from_args(args)
+    cfg = run_config(args)
     if args.truth is not None:
-        raise DatasetError("calibrate fits from the data alone: --truth is not used here")
-    loaded = [runner.load_selected(spec, args, find_truth=False) for spec in args.data]
+        raise UsageError("calibrate fits from the data alone: --truth is not used here")
+    loaded = [runner.load_selected(spec, selection(args), find_truth=False) for spec in args.data]
     result = calibrate.fit(loaded, cfg.noise, calibrate.settings(args.window, args.velocity_bias))
     calibrate.write_toml(args.out, result, [d.name for d in loaded])
     print(calibrate.describe(result))
@@ -202,11 +247,11 @@ def cmd_calibrate(args) -> int:
 
 def check_one(args) -> int:
     """`vislam consistency DATA`: exit 0 when every check passes, 1 when one fails."""
-    from vislam.bench import config, consistency, runner
+    from vislam.bench import consistency, runner
     from vislam.bench.files import StagedDir
 
-    cfg = config.from_args(args)
-    dataset = runner.load_selected(args.data, args)
+    cfg = run_config(args)
+    dataset = runner.load_selected(args.data, selection(args))
     report, ekf, smoother = consistency.check(dataset, cfg)
     with StagedDir(args.out) as stage:
         consistency.write_check(stage, dataset.name, report, ekf, smoother, cfg)
@@ -216,7 +261,7 @@ def check_one(args) -> int:
 
 
 def cmd_consistency(args) -> int:
-    from vislam.bench import config, consistency
+    from vislam.bench import consistency
     from vislam.bench.files import StagedDir
 
     single = {"--linearisation": args.linearisation is not None, "--truth": args.truth is not None,
@@ -225,17 +270,17 @@ def cmd_consistency(args) -> int:
     monte_carlo = {"--jobs": args.jobs != 1, "--landmark-range": args.landmark_range is not None}
     unused = [flag for flag, given in (monte_carlo if args.runs is None else single).items() if given]
     if unused:
-        raise DatasetError(f"{', '.join(unused)}: " + ("only with --runs (the Monte Carlo)" if args.runs is None
+        raise UsageError(f"{', '.join(unused)}: " + ("only with --runs (the Monte Carlo)" if args.runs is None
                                                        else "not with --runs (the Monte Carlo runs every linearisation)"))
     if args.runs is None:
         return check_one(args)
     if args.data not in ("synthetic", "synthetic-small"):
-        raise DatasetError(f"--runs draws the generator's drives: DATA must be synthetic or synthetic-small, got {args.data}")
-    if args.runs < 2 or args.jobs < 1:
-        raise DatasetError("--runs must be >= 2 and --jobs >= 1")
+        raise UsageError(f"--runs draws the generator's drives: DATA must be synthetic or synthetic-small, got {args.data}")
+    if args.runs < 2:
+        raise UsageError("--runs must be >= 2")
     if args.landmark_range is not None and not args.landmark_range > 1.0:
-        raise DatasetError(f"--landmark-range must be above 1 m, got {args.landmark_range}")
-    cfg = config.from_args(args)
+        raise UsageError(f"--landmark-range must be above 1 m, got {args.landmark_range}")
+    cfg = run_config(args)
     frames = 120 if args.data == "synthetic-small" else None
     mc = consistency.monte_carlo(cfg, args.runs, args.jobs, frames, consistency.VARIANTS, args.landmark_range)
     with StagedDir(args.out) as stage:
@@ -253,11 +298,21 @@ COMMANDS = {"datasets": cmd_datasets, "synth": cmd_synth, "dump-config": cmd_dum
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    """The exit code of one command: 0 done, 1 a check or fit that did not pass, 2 a user error (one line)."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a flag error argparse has reported (2)
+        return int(exc.code or 0)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="vislam: %(message)s")
     try:
         return COMMANDS[args.command](args)
-    except DatasetError as exc:
+    except UsageError as exc:  # flags that do not fit together: argparse reports it with the command's usage
+        try:
+            parser.commands[args.command].error(str(exc))
+        except SystemExit as stop:
+            return int(stop.code)
+    except VislamError as exc:
         print(f"vislam: error: {exc}", file=sys.stderr)
         return EXIT_USER_ERROR
     except OSError as exc:  # an unwritable --out, a file vanishing mid-read

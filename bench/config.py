@@ -1,7 +1,7 @@
 """The resolved configuration of a run: frozen dataclasses, then a TOML file, then CLI flags.
 
 Sections: ``[noise]`` (`vislam.core.estimation.NoiseModel`, shared by every backend), ``[ekf]``
-(`vislam.filters.ekf.EKFConfig`) and ``[isam2]`` (`smoothers.isam2.ISAM2Config`). Every run writes the
+(`vislam.filters.ekf.EKFConfig`) and ``[isam2]`` (`vislam.smoothers.isam2.ISAM2Config`). Every run writes the
 resolved config beside its results.
 """
 
@@ -12,14 +12,10 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from vislam.core.datasets import DatasetError
+from vislam.core.errors import ConfigError
 from vislam.core.estimation import NoiseModel
 from vislam.filters.ekf import EKFConfig
 from vislam.smoothers.isam2 import ISAM2Config
-
-
-class ConfigError(DatasetError):
-    """A user-facing problem with a config file or flag (one line, exit code 2)."""
 
 
 @dataclass(frozen=True)
@@ -111,10 +107,9 @@ def load(path: Path | None = None, preset: str = "default") -> RunConfig:
     return config
 
 
-def from_args(args) -> RunConfig:
-    """The config of a command: ``--preset``, then ``--config`` TOML, then the EKF flags it has."""
-    config = load(args.config, args.preset)
-    linearisation = getattr(args, "linearisation", None)
+def resolve(path: Path | None = None, preset: str = "default", linearisation: str | None = None) -> RunConfig:
+    """The config of a run: the ``preset``, then the TOML file at ``path``, then the EKF linearisation."""
+    config = load(path, preset)
     if linearisation is not None:
         config = dataclasses.replace(config, ekf=dataclasses.replace(config.ekf, linearisation=linearisation))
     return config

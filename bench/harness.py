@@ -14,6 +14,7 @@ import datetime as dt
 import multiprocessing
 import os
 from pathlib import Path
+from typing import Sequence
 
 import matplotlib
 
@@ -25,6 +26,7 @@ from vislam.bench import config as config_mod  # noqa: E402
 from vislam.bench import calibrate, files, metrics, plots, report, runner  # noqa: E402
 from vislam.core import chi2, datasets  # noqa: E402
 from vislam.core.datasets import Dataset  # noqa: E402
+from vislam.core.errors import ConfigError  # noqa: E402
 
 # The built-in default, with a feature stride each: kitti00-vo keeps ~1,300 landmarks in view, where
 # the EKF's joint covariance costs ~1 s per frame (113 s in all); every 3rd id keeps it to seconds.
@@ -160,52 +162,57 @@ def default_out() -> Path:
     return Path("results") / dt.datetime.now().strftime("%Y%m%d-%H%M%S")
 
 
-def main(args) -> int:
-    cfg = config_mod.from_args(args)
-    if args.data:
-        strides = {s: args.feature_stride for s in args.data}
-    else:
-        strides = {s: k if args.feature_stride == 1 else args.feature_stride for s, k in DEFAULT_DATA.items()}
-    if args.jobs < 1:
-        raise datasets.DatasetError(f"--jobs must be >= 1, got {args.jobs}")
-    if args.truth is not None and len(strides) != 1:
-        raise datasets.DatasetError("--truth names the truth of one dataset: give exactly one DATA with it")
-    loaded = {s: runner.load_selected(s, args, feature_stride=k) for s, k in strides.items()}
-    names = [d.name for d in loaded.values()]
-    if len(set(names)) != len(names):
-        raise datasets.DatasetError(f"two datasets share a name ({', '.join(names)}): rename one")
-    configs, fits = {s: cfg for s in loaded}, {}
-    if args.calibrate:
-        for spec, dataset in loaded.items():  # the noise of each dataset fitted from its own data
-            fits[spec] = calibrate.fit([dataset], cfg.noise, calibrate.settings())
-            configs[spec] = dataclasses.replace(cfg, noise=fits[spec].noise)
-            print(f"{dataset.name}: " + calibrate.describe(fits[spec]).replace("\n", "\n  "))
-    results = run_all(loaded, configs, args.jobs)
-    out = args.out or default_out()
-    summary = {"datasets": {}, "preset": args.preset, "calibrated": bool(args.calibrate),
+def default_datasets(selection: runner.Selection = runner.Selection()) -> list[Dataset]:
+    """The built-in default (`DEFAULT_DATA`), each at its own feature stride unless ``selection`` sets one."""
+    return [runner.load_selected(name, dataclasses.replace(selection, feature_stride=stride if selection.feature_stride == 1
+                                                           else selection.feature_stride))
+            for name, stride in DEFAULT_DATA.items()]
+
+
+def bench(loaded: Sequence[Dataset], cfg: config_mod.RunConfig, out: Path, jobs: int = 1, calibrate_noise: bool = False,
+          preset: str = "default") -> dict:
+    """Every run of `bench_runs` on each dataset, ``jobs`` processes at a time; writes ``metrics.json``, the
+    figures, ``report.md``/``report.html`` and each run's files into ``out`` (staged: all or nothing) and
+    returns the summary that ``metrics.json`` holds. ``calibrate_noise``: fit each dataset's ``[noise]``
+    from its own data first (as `vislam calibrate`); ``preset`` names the config's base in the report."""
+    if jobs < 1:
+        raise ConfigError(f"jobs must be >= 1, got {jobs}")
+    names = [d.name for d in loaded]
+    if not loaded or len(set(names)) != len(names):
+        raise datasets.DatasetError(f"the bench needs datasets with distinct names, got {', '.join(names) or 'none'}")
+    by_name = {d.name: d for d in loaded}
+    configs, fits = {name: cfg for name in by_name}, {}
+    if calibrate_noise:
+        for name, dataset in by_name.items():  # the noise of each dataset fitted from its own data
+            fits[name] = calibrate.fit([dataset], cfg.noise, calibrate.settings())
+            configs[name] = dataclasses.replace(cfg, noise=fits[name].noise)
+            print(f"{name}: " + calibrate.describe(fits[name]).replace("\n", "\n  "))
+    results = run_all(by_name, configs, jobs)
+    summary = {"datasets": {}, "preset": preset, "calibrated": bool(calibrate_noise),
                "config": config_mod.as_dict(cfg), "machine": {"cpus": os.cpu_count()}}
     figs = {}
     with files.StagedDir(out) as stage:
-        for spec, dataset in loaded.items():
-            res = results[spec]
-            summary["datasets"][dataset.name], series = dataset_metrics(dataset, res)
-            summary["datasets"][dataset.name]["feature_stride"] = strides[spec]
-            if spec in fits:
-                summary["datasets"][dataset.name]["calibration"] = fits[spec].summary()
-                (stage / dataset.name).mkdir(parents=True, exist_ok=True)
-                (stage / dataset.name / "noise.toml").write_text(calibrate.toml_text(fits[spec], [dataset.name]))
-            runs = bench_runs(configs[spec])
+        for name, dataset in by_name.items():
+            res = results[name]
+            summary["datasets"][name], series = dataset_metrics(dataset, res)
+            summary["datasets"][name]["feature_stride"] = dataset.feature_stride
+            if name in fits:
+                summary["datasets"][name]["calibration"] = fits[name].summary()
+                (stage / name).mkdir(parents=True, exist_ok=True)
+                (stage / name / "noise.toml").write_text(calibrate.toml_text(fits[name], [name]))
+            runs = bench_runs(configs[name])
             for label, r in res.items():
-                runner.write_files(stage / dataset.name, dataset, r, runs[label][1])
-            figs[dataset.name] = figures(stage, dataset, res, series)
+                runner.write_files(stage / name, dataset, r, runs[label][1])
+            figs[name] = figures(stage, dataset, res, series)
         files.write_json(stage / "metrics.json", summary)
         (stage / "config.toml").write_text(config_mod.to_toml(cfg))
         report.write(stage, summary, figs)
-    if args.out is None:
-        latest = out.parent / "latest"
-        if latest.is_symlink() or not latest.exists():
-            latest.unlink(missing_ok=True)
-            latest.symlink_to(out.name)
-    print(report.console_table(summary))
-    print(f"report: {out / 'report.html'}")
-    return 0
+    return summary
+
+
+def link_latest(out: Path) -> None:
+    """``results/latest`` -> the newest timestamped bench (a real directory of that name is left alone)."""
+    latest = out.parent / "latest"
+    if latest.is_symlink() or not latest.exists():
+        latest.unlink(missing_ok=True)
+        latest.symlink_to(out.name)

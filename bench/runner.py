@@ -47,11 +47,21 @@ class RunResult:
     label: str = ""  # names the run's files; the backend unless a bench runs one backend twice
 
 
-def load_selected(spec, args, feature_stride: int | None = None, find_truth: bool = True):
-    """A dataset with the selection flags of ``args`` applied (and its truth, see `vislam.core.datasets.load`)."""
-    return datasets.load(spec, feature_stride=args.feature_stride if feature_stride is None else feature_stride,
-                         max_frames=args.max_frames, frame_range=args.frame_range, truth=getattr(args, "truth", None),
-                         find_truth=find_truth)
+@dataclass(frozen=True)
+class Selection:
+    """What of a dataset to use: every ``feature_stride``-th landmark id, at most ``max_frames`` frames of
+    ``frame_range`` (start, stop), and the truth file to score with (``None``: the one beside the file)."""
+
+    feature_stride: int = 1
+    max_frames: int | None = None
+    frame_range: tuple[int, int] | None = None
+    truth: Path | None = None
+
+
+def load_selected(spec, selection: Selection = Selection(), find_truth: bool = True) -> Dataset:
+    """A dataset (file or built-in name) with ``selection`` applied (its truth: `vislam.core.datasets.load`)."""
+    return datasets.load(spec, feature_stride=selection.feature_stride, max_frames=selection.max_frames,
+                         frame_range=selection.frame_range, truth=selection.truth, find_truth=find_truth)
 
 
 def peak_rss_mb() -> float:

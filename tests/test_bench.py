@@ -72,3 +72,15 @@ def test_report_is_self_contained_with_every_figure(bench_dir):
     assert (bench_dir / "config.toml").is_file()
     assert "Huber kernel (k = 2.8" in md and "χ²(4) 0.999 quantile" in md  # where the backends differ
     assert not any(p.name.startswith(".") for p in bench_dir.parent.iterdir()), "staging folder left behind"
+
+
+def test_bench_is_a_library_call(tmp_path):
+    from vislam.bench import config, harness, runner
+
+    dataset = runner.load_selected("synthetic-small", runner.Selection(feature_stride=2, max_frames=30))
+    summary = harness.bench([dataset], config.resolve(), tmp_path / "lib", jobs=2)
+    assert json.loads((tmp_path / "lib" / "metrics.json").read_text()) == json.loads(json.dumps(summary))
+    assert summary["datasets"]["synthetic-small"]["feature_stride"] == 2 and summary["datasets"]["synthetic-small"]["frames"] == 30
+    with pytest.raises(datasets.DatasetError, match="distinct names"):
+        harness.bench([dataset, dataset], config.resolve(), tmp_path / "twice")
+    assert not (tmp_path / "twice").exists()

@@ -35,7 +35,7 @@ def test_datasets_check_reports_the_extrinsic(capsys):
 
 def test_synth_writes_a_loadable_file(tmp_path, capsys):
     out = tmp_path / "s.npz"
-    code, text, _ = run_cli(capsys, "synth", out, "--preset", "small", "--seed", "3", "--outliers", "0.03")
+    code, text, _ = run_cli(capsys, "synth", out, "--size", "small", "--seed", "3", "--outliers", "0.03")
     assert code == 0 and "wrote" in text
     ds = datasets.load(out)
     assert ds.gt_world_T_imu is not None and ds.num_frames == 120

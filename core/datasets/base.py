@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
 
 from vislam.core.camera import StereoCamera
-
-
-class DatasetError(ValueError):
-    """A user-facing problem with an input file: the message is one line naming the problem."""
+from vislam.core.errors import DatasetError
 
 
 @dataclass(frozen=True)
@@ -79,6 +77,7 @@ class Dataset:
     gt_frames: np.ndarray | None = None
     gt_source: str | None = None
     start_world_T_imu: np.ndarray | None = None
+    feature_stride: int = 1  # only landmark ids divisible by it are kept (`select`)
 
     @property
     def num_frames(self) -> int:
@@ -136,7 +135,8 @@ class Dataset:
         frames = obs.frames_of_rows()[rows] - start
         kept = Observations.from_triplets(stop - start, frames, obs.landmark_ids[rows], obs.pixels[rows])
         return replace(self, timestamps=self.timestamps[start:stop], velocities=self.velocities[start:stop],
-                       observations=kept, **self._truth_from(start, stop))
+                       observations=kept, feature_stride=math.lcm(self.feature_stride, feature_stride),
+                       **self._truth_from(start, stop))
 
     def _truth_from(self, start: int, stop: int) -> dict:
         """The truth fields of frames ``[start, stop)``. A later first frame starts the world at its IMU
