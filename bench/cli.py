@@ -56,7 +56,7 @@ def frame_range(text: str) -> tuple[int, int]:
 
 
 def _config(parser: argparse.ArgumentParser, linearisation: bool = True) -> None:
-    parser.add_argument("--config", type=Path, default=None, metavar="FILE", help="TOML overrides ([noise], [ekf], [isam2])")
+    parser.add_argument("--config", type=Path, default=None, metavar="FILE", help="TOML overrides ([noise], [ekf], [isam2], [batch])")
     parser.add_argument("--preset", default="default", help="base configuration: default (tuned on synthetic data), real or course")
     if linearisation:
         parser.add_argument("--linearisation", default=None, choices=LINEARISATIONS,

@@ -1,7 +1,8 @@
 """The resolved configuration of a run: frozen dataclasses, then a TOML file, then CLI flags.
 
 Sections: ``[noise]`` (`vislam.core.estimation.NoiseModel`, shared by every backend), ``[ekf]``
-(`vislam.filters.ekf.EKFConfig`) and ``[isam2]`` (`vislam.smoothers.isam2.ISAM2Config`). Every run writes the
+(`vislam.filters.ekf.EKFConfig`), ``[isam2]`` (`vislam.smoothers.config.ISAM2Config`) and ``[batch]``
+(`vislam.smoothers.config.BatchConfig`). Every run writes the
 resolved config beside its results.
 """
 
@@ -15,7 +16,7 @@ from pathlib import Path
 from vislam.core.errors import ConfigError
 from vislam.core.estimation import NoiseModel
 from vislam.filters.ekf import EKFConfig
-from vislam.smoothers.isam2 import ISAM2Config
+from vislam.smoothers.config import BatchConfig, ISAM2Config
 
 
 @dataclass(frozen=True)
@@ -23,6 +24,7 @@ class RunConfig:
     noise: NoiseModel = field(default_factory=NoiseModel)
     ekf: EKFConfig = field(default_factory=EKFConfig)
     isam2: ISAM2Config = field(default_factory=ISAM2Config)
+    batch: BatchConfig = field(default_factory=BatchConfig)
 
 
 STEP_S = 0.1  # the course data's 10 Hz: course values are per step, ours per second
@@ -67,7 +69,8 @@ def _coerce(name: str, value, current):
     return value
 
 
-RENAMED = {"ekf.fej": "renamed: linearisation = \"fej\""}  # keys of earlier releases -> what to write now
+RENAMED = {"ekf.fej": "renamed: linearisation = \"fej\"", "isam2.batch_method": "moved: [batch] method",
+           "isam2.batch_max_iterations": "moved: [batch] max_iterations"}  # keys of earlier releases -> what to write now
 
 
 def override(obj, values: dict, prefix: str = ""):

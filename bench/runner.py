@@ -22,7 +22,8 @@ from vislam.core.datasets import Dataset
 from vislam.core.estimation import Estimate, frames
 from vislam.filters.ekf import EKF
 from vislam.filters.prediction import DeadReckoning
-from vislam.smoothers.isam2 import BatchSmoother, ISAM2Smoother
+from vislam.smoothers.batch import BatchSmoother
+from vislam.smoothers.isam2 import ISAM2Smoother
 
 log = logging.getLogger("vislam")
 
@@ -32,7 +33,7 @@ BACKENDS = {
     # cfg.ekf.mode picks the mode; a dataset knows each landmark's last sighting (no re-initialisations)
     "ekf": lambda ds, cfg: EKF(ds.camera, ds.initial_world_T_imu, cfg.noise, cfg.ekf, ds.last_sightings()),
     "isam2": lambda ds, cfg: ISAM2Smoother(ds.camera, ds.initial_world_T_imu, cfg.noise, cfg.isam2, ds.last_sightings()),
-    "batch": lambda ds, cfg: BatchSmoother(ds.camera, ds.initial_world_T_imu, cfg.noise, cfg.isam2),
+    "batch": lambda ds, cfg: BatchSmoother(ds.camera, ds.initial_world_T_imu, cfg.noise, cfg.isam2, cfg.batch),
 }
 
 

@@ -60,6 +60,23 @@ def pose3(T: np.ndarray) -> gtsam.Pose3:
     return gtsam.Pose3(np.asarray(T, dtype=float))
 
 
+def values_at(estimates: dict[int, np.ndarray], keys) -> gtsam.Values:
+    """The ``keys`` of ``estimates`` (4x4 ``world_T_imu`` for an ``X``, the point for an ``L``) as GTSAM values."""
+    values = gtsam.Values()
+    for key in keys:
+        if key_kind(key)[0] == _POSE_CHR:
+            values.insert(key, pose3(estimates[key]))
+        else:
+            values.insert(key, np.asarray(estimates[key], dtype=float))
+    return values
+
+
+def estimates_of(values: gtsam.Values) -> dict[int, np.ndarray]:
+    """Every key of ``values`` as in `values_at`."""
+    return {key: values.atPose3(key).matrix() if key_kind(key)[0] == _POSE_CHR else values.atPoint3(key)
+            for key in values.keys()}
+
+
 def gaussian(cov: np.ndarray) -> gtsam.noiseModel.Base:
     """A GTSAM Gaussian for ``cov`` (already in GTSAM order); diagonal when it is diagonal."""
     cov = np.asarray(cov, dtype=float)

@@ -5,13 +5,14 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 import pytest
-
 from vislam.core import se3
 from vislam.core.datasets import synthetic
 from vislam.core.estimation import Frame, NoiseModel, frames
 from vislam.filters.prediction import DeadReckoning, motion
 from vislam.smoothers import graph as G
-from vislam.smoothers.isam2 import BatchSmoother, ISAM2Config, ISAM2Smoother
+from vislam.smoothers.batch import BatchSmoother
+from vislam.smoothers.config import ISAM2Config
+from vislam.smoothers.isam2 import ISAM2Smoother
 
 RNG = np.random.default_rng(7)
 

@@ -23,7 +23,8 @@ import numpy as np
 from vislam.core.datasets import load, synthetic
 from vislam.core.estimation import NoiseModel, frames
 from vislam.filters.prediction import DeadReckoning
-from vislam.smoothers.isam2 import ISAM2Config, ISAM2Smoother
+from vislam.smoothers.config import ISAM2Config
+from vislam.smoothers.isam2 import ISAM2Smoother
 
 spec = json.loads({spec!r})
 if spec["data"].startswith("synthetic:"):

@@ -1,0 +1,92 @@
+"""Settings of the smoothers: `ISAM2Config` (the graph both build, and iSAM2) and `BatchConfig` (the batch solve)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+
+from vislam.core import chi2
+
+
+@dataclass(frozen=True)
+class ISAM2Config:
+    """iSAM2 and graph settings.
+
+    ``huber_k`` is the Huber threshold on the whitened 3-D stereo residual norm (block reweighting);
+    2.8 = sqrt of the 95% chi-square quantile with 3 dof. ``None`` turns the robust kernel off (for the
+    consistency comparison with the EKF, whose outlier gate is a chi-square test instead).
+    """
+
+    relinearize_threshold: float = 0.1
+    relinearize_skip: int = 10
+    factorization: str = "CHOLESKY"  # or "QR"
+    huber_k: float | None = 2.8
+    # Predicted-reprojection check for an existing landmark: squared Mahalanobis distance of
+    # z - z_hat with S = H_m P_m H_m^T + H_x W H_x^T + s^2 I (P_m: its triangulation covariance,
+    # W: this step's process noise), against the chi-square(4) quantile of this probability (the EKF's
+    # gate, EKFConfig.chi2_probability, has the same form). None = no check.
+    reprojection_probability: float | None = 0.999
+    # ... but never reject an observation that reprojects within this many pixels (every coordinate):
+    # the chi-square test alone rejects a third of the real observations of 03.npz, whose errors
+    # exceed the 1 px model; the Huber kernel handles those, the gate is for gross errors.
+    reprojection_floor_px: float = 10.0
+    min_depth: float = 0.1  # m; an existing landmark must be this far in front of the predicted camera
+    fixed_lag: int | None = None  # frames kept in the smoother; None = keep everything (full smoothing)
+    marginalize_every: int = 10  # frames between marginalisations when fixed_lag is set
+    # When a landmark seen in this frame sits farther than this (m) from its linearisation point after
+    # the update, relinearise at once (a second, forced update) instead of waiting for the skip: a
+    # far landmark triangulated from one noisy disparity otherwise jumps by tens of metres on a stale
+    # linearisation, can land behind the cameras and drag the poses. None = plain iSAM2.
+    relinearize_landmark_m: float | None = 1.0
+    final_updates: int = 2  # extra forced-relinearisation iSAM2 updates in result(), 0 = none
+    # Every this many frames, the online marginal covariance of the new pose (right after its update,
+    # in Estimate.pose_cov, NaN on the other frames): what the EKF's pose covariance should match.
+    # Each costs a marginal (tens of ms). None = no pose covariances.
+    online_covariance_every: int | None = None
+    max_recovery_attempts: int = 5  # per failed update, before falling back to the pose chain
+
+    def __post_init__(self):
+        def positive_or_none(name, minimum=0.0):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, (int, float)) and v > minimum):
+                raise ValueError(f"{name} must be a number > {minimum} or None, got {v!r}")
+
+        if self.factorization.upper() not in ("CHOLESKY", "QR"):
+            raise ValueError(f"factorization must be 'CHOLESKY' or 'QR', got {self.factorization!r}")
+        every = self.online_covariance_every
+        if every is not None and not (isinstance(every, int) and not isinstance(every, bool) and every >= 1):
+            raise ValueError(f"online_covariance_every must be a whole number >= 1 or None, got {every!r}")
+        if self.fixed_lag is not None and not (isinstance(self.fixed_lag, int) and self.fixed_lag >= 2):
+            raise ValueError(f"fixed_lag must be at least 2 frames (or None), got {self.fixed_lag!r}")
+        for name in ("huber_k", "relinearize_landmark_m"):
+            positive_or_none(name)
+        if self.reprojection_probability is not None:
+            chi2.quantile(self.reprojection_probability, 4)  # validates the range
+        if self.relinearize_threshold < 0 or self.reprojection_floor_px < 0 or self.min_depth < 0:
+            raise ValueError("relinearize_threshold, reprojection_floor_px and min_depth must be >= 0")
+        if min(self.relinearize_skip, self.marginalize_every, self.max_recovery_attempts) < 1:
+            raise ValueError("relinearize_skip, marginalize_every and max_recovery_attempts must be >= 1")
+        if self.final_updates < 0:
+            raise ValueError(f"final_updates must be >= 0, got {self.final_updates}")
+
+    def isam2_params(self) -> gtsam.ISAM2Params:
+        p = gtsam.ISAM2Params()
+        p.setRelinearizeThreshold(self.relinearize_threshold)
+        p.relinearizeSkip = self.relinearize_skip
+        p.setFactorization(self.factorization.upper())
+        return p
+
+
+@dataclass(frozen=True)
+class BatchConfig:
+    """The batch solve of `vislam.smoothers.batch.BatchSmoother` (see `vislam.smoothers.graph.solve_batch`)."""
+
+    method: str = "lm"  # "lm" (diagonal damping) or "dogleg"
+    max_iterations: int = 100
+
+    def __post_init__(self):
+        if self.method not in ("lm", "dogleg"):
+            raise ValueError(f"method must be 'lm' or 'dogleg', got {self.method!r}")
+        if self.max_iterations < 1:
+            raise ValueError(f"max_iterations must be >= 1, got {self.max_iterations}")

@@ -1,0 +1,70 @@
+"""Bounded memory for the iSAM2 smoother (``ISAM2Config.fixed_lag``).
+
+Every ``marginalize_every`` frames, poses older than the lag and the landmarks last seen before it
+(given ``last_sightings``, only those never seen again) are marginalised exactly, at the current
+linearisation point, into ``LinearContainerFactor``s on the remaining variables, and iSAM2 is
+rebuilt over the window. Their last estimates are kept for the smoothed outputs.
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+from vislam.smoothers import graph as G
+from vislam.smoothers.graph import L, X
+
+
+class FixedLag:
+    """Which variables leave the window and when, and the last estimates of those that left."""
+
+    def __init__(self, lag: int | None, every: int, last_sightings: np.ndarray | None = None):
+        """``last_sightings`` (by landmark id, the last frame with a row of it, as a file dataset knows):
+        a landmark leaves only after its last sighting, so no later sighting is ignored."""
+        self.lag, self.every = lag, every
+        self.last_sightings = None if last_sightings is None else np.asarray(last_sightings, dtype=np.int64)
+        self.first_live_pose = 0
+        self.poses: dict[int, np.ndarray] = {}  # pose index -> its last world_T_imu
+        self.landmarks: dict[int, np.ndarray] = {}  # landmark id -> its last point
+
+    def due(self, k: int) -> bool:
+        return self.lag is not None and k >= self.lag and k % self.every == 0
+
+    def leaving(self, k: int, landmarks: dict[int, int]) -> tuple[range, list[int]]:
+        """The poses before ``k - lag + 1`` still live, and the live ``landmarks`` (id -> frame of
+        their latest sighting) last seen before it."""
+        cut = k - self.lag + 1
+        old_lms = [lid for lid, last in landmarks.items()
+                   if last < cut and (self.last_sightings is None or self.last_sightings[lid] <= k)]
+        return range(self.first_live_pose, max(cut, self.first_live_pose)), old_lms
+
+    def freeze(self, poses: range, landmark_ids: list[int], estimates: dict[int, np.ndarray]) -> None:
+        """Keep the last estimates of the variables that left; the window now starts after ``poses``."""
+        for j in poses:
+            self.poses[j] = estimates[X(j)]
+        for lid in landmark_ids:
+            self.landmarks[lid] = estimates[L(lid)]
+        self.first_live_pose = poses.stop
+
+    def smoothed(self, estimate: gtsam.Values, num_poses: int) -> np.ndarray:
+        """``world_T_imu`` of frames ``0 .. num_poses - 1``: frozen, or from ``estimate``."""
+        return np.array([self.poses[j] if j in self.poses else estimate.atPose3(X(j)).matrix()
+                         for j in range(num_poses)])
+
+
+def marginal_factors(factors: list[gtsam.NonlinearFactor], drop: set[int],
+                     estimates: dict[int, np.ndarray]) -> list[gtsam.LinearContainerFactor]:
+    """The marginal of ``factors`` on their variables outside ``drop``: the graph linearised at
+    ``estimates``, ``drop`` eliminated (Schur complement), one ``LinearContainerFactor`` per remaining
+    Gaussian factor. Raises ``RuntimeError`` when the elimination fails."""
+    graph = gtsam.NonlinearFactorGraph()
+    for f in factors:
+        graph.add(f)
+    _, remaining = graph.linearize(G.values_at(estimates, graph.keyVector())).eliminatePartialMultifrontal(
+        gtsam.KeyVector(sorted(drop)))
+    out = []
+    for i in range(remaining.size()):
+        factor = remaining.at(i)
+        if factor is not None and len(factor.keys()) > 0:
+            out.append(gtsam.LinearContainerFactor(factor, G.values_at(estimates, factor.keys())))
+    return out

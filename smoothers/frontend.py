@@ -1,0 +1,194 @@
+"""The graph both smoothers build, frame by frame: gating, landmark initialisation and factors.
+
+The graph (see :mod:`vislam.smoothers.graph`): a Pose3 ``X(k) = world_T_imu`` per frame, a prior on
+``X(0)``, one ``BetweenFactorPose3`` per step with the EKF's ``W(tau)``, and one
+``GenericStereoFactor3D`` per accepted stereo observation of landmark ``L(id)``.
+
+Observations pass the EKF's gates (:meth:`StereoCamera.valid`: disparity and depth) and, for a
+landmark already in the graph, a predicted-reprojection check at the predicted pose of the frame
+(the point must lie in front of the camera and its reprojection error must pass a chi-square test,
+``ISAM2Config.reprojection_probability``). A new landmark is triangulated from the predicted pose of
+its first accepted sighting (with ``NoiseModel.init_max_depth``, the EKF's rule of
+:class:`vislam.core.estimation.DelayedInitialisation` picks that sighting).
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+from vislam.core import chi2
+from vislam.core.camera import StereoCamera
+from vislam.core.estimation import DelayedInitialisation, Estimate, Frame, NoiseModel, motion_increment, repeated_rows
+from vislam.smoothers import graph as G
+from vislam.smoothers.config import ISAM2Config
+from vislam.smoothers.graph import L, X
+
+COUNTERS = (
+    "frames",
+    "observations",  # stereo observations received
+    "factors_added",  # stereo factors in the graph (ever added)
+    "landmarks_added",
+    "gated_disparity_depth",  # camera.valid: disparity <= min_disparity or depth > max_depth
+    "behind_camera",  # existing landmark behind (or too close to) the camera at the predicted pose
+    "gated_reprojection",  # existing landmark fails the predicted-reprojection chi-square test
+    "ignored_dropped_landmark",  # observation of a landmark dropped by a recovery
+    "ignored_marginalized_landmark",  # observation of a landmark already marginalised (fixed lag)
+    "duplicate_observations",  # a second observation of one landmark in one frame
+    "sightings_before_initialisation",  # NoiseModel.init_max_depth: sightings before a landmark may enter
+    "dropped_factors",  # stereo factors removed by recoveries
+    "dropped_landmarks",
+    "dropped_degenerate",  # of which: behind every camera observing them when a rebuild was needed
+    "forced_relinearizations",  # extra updates, see ISAM2Config.relinearize_landmark_m
+    "recoveries",  # failed updates recovered by dropping factors and rebuilding
+    "last_resort_rebuilds",  # recoveries that kept only the pose chain
+    "failed_marginalizations",  # fixed lag: an elimination that failed (the window is kept as it is)
+    "failed_marginal_covariances",  # result(marginal_ids): a landmark whose covariance GTSAM could not give
+    "rebuilds",  # fresh ISAM2 objects built (recoveries and marginalisations)
+    "marginalizations",
+    "marginalized_poses",
+    "marginalized_landmarks",
+)
+
+
+class GraphFrontEnd:
+    """What both smoothers share: gating, landmark initialisation and factor construction.
+
+    Subclasses provide the current estimates (``_pose_estimate``, ``_landmark_estimate``) and commit
+    one frame's new factors and values (``_commit``).
+    """
+
+    def __init__(self, camera: StereoCamera, world_T_imu0: np.ndarray, noise: NoiseModel, config: ISAM2Config):
+        self.camera, self.noise, self.config = camera, noise, config
+        self.world_T_imu0 = np.asarray(world_T_imu0, dtype=float).copy()
+        self.stereo = G.StereoFactory(camera, noise.pixel_sigma, config.huber_k)
+        p = config.reprojection_probability
+        self._reprojection_gate = None if p is None else chi2.quantile(p, 4)
+        self._initialisation = DelayedInitialisation(camera, noise.init_max_depth)
+        self.stats = {name: 0 for name in COUNTERS}
+        self._k = -1
+        self._landmarks: dict[int, int] = {}  # live landmark id -> frame of its latest accepted sighting
+        self._lm_cov: dict[int, np.ndarray] = {}  # triangulation covariance at first sighting (for the gate)
+        self._dropped: set[int] = set()
+        self._marginalized: set[int] = set()
+        self._timestamps: list[float] = []
+        self._per_frame: dict[str, list] = {"stereo_factors": [], "new_landmarks": []}
+
+    # -- to provide ------------------------------------------------------------------------
+    def _pose_estimate(self, k: int) -> np.ndarray:
+        """``world_T_imu`` of frame ``k``."""
+        raise NotImplementedError
+
+    def _landmark_estimate(self, landmark_id: int) -> np.ndarray:
+        raise NotImplementedError
+
+    def _commit(self, k: int, motion: list, stereo: list, values: gtsam.Values, new_ids: list[int]) -> None:
+        raise NotImplementedError
+
+    # -- the frame -------------------------------------------------------------------------
+    def _initial_landmarks(self, world_T_imu: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Points (n, 3) triangulated at their first accepted sighting and their pixel-noise covariances
+        (n, 3, 3) (a hook for tests)."""
+        m, cov, _ = self.camera.triangulate(world_T_imu, z, self.noise.pixel_sigma**2)
+        return m, cov
+
+    def process(self, frame: Frame) -> None:
+        k = int(frame.k)
+        if k != self._k + 1:
+            raise ValueError(f"frames must arrive in order: expected frame {self._k + 1}, got {k}")
+        self._k = k
+        self.stats["frames"] += 1
+        self._timestamps.append(frame.t)
+        values = gtsam.Values()
+        if k == 0:
+            world_T_imu = self.world_T_imu0
+            motion = [G.prior_factor(world_T_imu, self.noise)]
+        else:
+            u = self.noise.corrected(frame.u)
+            world_T_imu = self._pose_estimate(k - 1) @ motion_increment(u, frame.tau)
+            motion = [G.between_factor(k, u, frame.tau, self.noise)]
+        values.insert(X(k), G.pose3(world_T_imu))
+
+        stereo: list[tuple[int, gtsam.NonlinearFactor]] = []
+        new_ids: list[int] = []
+        ids = np.asarray(frame.landmark_ids, dtype=np.int64)
+        z = np.asarray(frame.pixels, dtype=float).reshape(-1, 4)
+        self.stats["observations"] += int(ids.size)
+        if ids.size:
+            ok = self.camera.valid(z, self.noise.min_disparity, self.noise.max_depth)
+            self.stats["gated_disparity_depth"] += int(np.count_nonzero(~ok))
+            repeat = repeated_rows(ids, ok)
+            self.stats["duplicate_observations"] += int(np.count_nonzero(repeat))
+            existing_rows, new_rows = [], []
+            for row in np.flatnonzero(ok & ~repeat):
+                lid = int(ids[row])
+                if lid in self._landmarks:
+                    existing_rows.append(row)
+                elif lid in self._dropped:
+                    self.stats["ignored_dropped_landmark"] += 1
+                elif lid in self._marginalized:
+                    self.stats["ignored_marginalized_landmark"] += 1
+                else:
+                    new_rows.append(row)
+            if existing_rows:
+                rows = np.array(existing_rows)
+                m = np.array([self._landmark_estimate(int(ids[r])) for r in rows])
+                q = self.camera.world_to_camera(world_T_imu, m)
+                in_front = q[:, 2] > self.config.min_depth
+                self.stats["behind_camera"] += int(np.count_nonzero(~in_front))
+                accept = in_front.copy()
+                if self._reprojection_gate is not None and np.any(in_front):
+                    d2 = np.full(rows.size, np.inf)
+                    d2[in_front] = self._reprojection_d2(world_T_imu, m[in_front], z[rows[in_front]],
+                                                         [int(ids[r]) for r in rows[in_front]], frame.tau)
+                    with np.errstate(divide="ignore", invalid="ignore"):
+                        px = np.max(np.abs(self.camera.project_camera(q) - z[rows]), axis=1)
+                    far = in_front & ~(d2 <= self._reprojection_gate) & ~(px <= self.config.reprojection_floor_px)
+                    self.stats["gated_reprojection"] += int(np.count_nonzero(far))
+                    accept &= ~far
+                for r in rows[accept]:
+                    lid = int(ids[r])
+                    stereo.append((lid, self.stereo(k, lid, z[r])))
+            new = np.array(new_rows, dtype=np.int64)
+            if new.size:
+                ready = self._initialisation.ready(ids[new], z[new])
+                self.stats["sightings_before_initialisation"] += int(np.count_nonzero(~ready))
+                new = new[ready]
+            if new.size:
+                m, cov = self._initial_landmarks(world_T_imu, z[new])
+                for r, point, P in zip(new, m, cov):
+                    lid = int(ids[r])
+                    self._lm_cov[lid] = P
+                    values.insert(L(lid), np.asarray(point, dtype=float))
+                    stereo.append((lid, self.stereo(k, lid, z[r])))
+                    new_ids.append(lid)
+        self._per_frame["stereo_factors"].append(len(stereo))
+        self._per_frame["new_landmarks"].append(len(new_ids))
+        self._commit(k, motion, stereo, values, new_ids)
+
+    def _reprojection_d2(self, world_T_imu, m, z, lids, tau) -> np.ndarray:
+        """``r^T S^-1 r`` for ``r = z - z_hat`` at the predicted pose (see ``reprojection_probability``)."""
+        z_hat, Hx, Hm = self.camera.jacobians(world_T_imu, m)
+        P = np.array([self._lm_cov[lid] for lid in lids])
+        W = self.noise.W(max(float(tau), 0.0))
+        S = Hm @ P @ np.swapaxes(Hm, 1, 2) + Hx @ W @ np.swapaxes(Hx, 1, 2) + self.noise.pixel_sigma**2 * np.eye(4)
+        r = z - z_hat
+        try:
+            return np.einsum("ni,ni->n", r, np.linalg.solve(S, r[..., None])[..., 0])
+        except np.linalg.LinAlgError:
+            return np.full(len(lids), np.inf)
+
+    # -- outputs ---------------------------------------------------------------------------
+    def _estimate(self, smoothed_world_T_imu: np.ndarray, online_world_T_imu: np.ndarray,
+                  lm: dict[int, np.ndarray], covs: dict[int, np.ndarray]) -> Estimate:
+        ids = np.array(sorted(lm), dtype=np.int64)
+        points = np.array([lm[i] for i in ids]).reshape(-1, 3)
+        cov = np.full((ids.size, 3, 3), np.nan)
+        for j, i in enumerate(ids):
+            if int(i) in covs:
+                cov[j] = covs[int(i)]
+        stats = dict(self.stats)
+        stats["landmarks"] = int(ids.size)
+        per_frame = {name: np.asarray(v) for name, v in self._per_frame.items()}
+        return Estimate(world_T_imu=online_world_T_imu, landmark_ids=ids, landmarks=points, landmark_cov=cov,
+                        smoothed_world_T_imu=smoothed_world_T_imu, stats=stats, per_frame=per_frame)
