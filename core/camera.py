@@ -1,7 +1,8 @@
-"""Rectified stereo camera: projection ``z = M pi(cam_T_imu T^-1 m)``, its Jacobians, triangulation.
+"""Rectified stereo camera: projection ``z = M pi(cam_T_imu world_T_imu^-1 m_world)``, its Jacobians, triangulation.
 
 ``z = [uL, vL, uR, vR]``; ``M = [[fsu,0,cu,0],[0,fsv,cv,0],[fsu,0,cu,-fsu b],[0,fsv,cv,0]]`` applied
-to the homogeneous projection ``pi(q) = q / q_z`` (course write-up, "Visual-Inertial SLAM").
+to the homogeneous projection ``pi(p_cam) = p_cam / z_cam`` of a point in the left optical frame
+(course write-up, "Visual-Inertial SLAM"). Points carry their frame: ``m_world``, ``p_imu``, ``p_cam``.
 The pose ``T = world_T_imu`` is perturbed on the right, ``T = mu exp(dxi^)``, ``dxi = [dp; dtheta]``.
 """
 
@@ -36,30 +37,30 @@ class StereoCamera:
 
     # --- projection -------------------------------------------------------------------------
 
-    def project_camera(self, q: np.ndarray) -> np.ndarray:
-        """Pixels ``M pi([q; 1])`` of points (..., 3) in the left optical frame -> (..., 4)."""
-        q = np.asarray(q, dtype=float)
-        z = q[..., 2]
-        x, y = q[..., 0] / z, q[..., 1] / z
+    def project_camera(self, p_cam: np.ndarray) -> np.ndarray:
+        """Pixels ``M pi([p_cam; 1])`` of points (..., 3) in the left optical frame -> (..., 4)."""
+        p_cam = np.asarray(p_cam, dtype=float)
+        z = p_cam[..., 2]
+        x, y = p_cam[..., 0] / z, p_cam[..., 1] / z
         uL = self.fsu * x + self.cu
         v = self.fsv * y + self.cv
         return np.stack([uL, v, uL - self.fsu * self.baseline / z, v], axis=-1)
 
     def world_to_camera(self, world_T_imu: np.ndarray, m_world: np.ndarray) -> np.ndarray:
-        """``q = cam_T_imu T^-1 m``: points (..., 3) in the left optical frame."""
+        """``p_cam = cam_T_imu world_T_imu^-1 m_world``: points (..., 3) in the left optical frame."""
         cam_T_world = self.cam_T_imu @ se3.inverse(world_T_imu)
         return se3.transform_points(cam_T_world, m_world)
 
     def project(self, world_T_imu: np.ndarray, m_world: np.ndarray) -> np.ndarray:
-        """``z = M pi(cam_T_imu T^-1 m)`` for landmarks (..., 3) seen from one pose -> (..., 4)."""
+        """``z = M pi(cam_T_imu world_T_imu^-1 m_world)`` for landmarks (..., 3) seen from one pose -> (..., 4)."""
         return self.project_camera(self.world_to_camera(world_T_imu, m_world))
 
-    def projection_jacobian(self, q: np.ndarray) -> np.ndarray:
-        """``dz/dq = M dpi/dq`` restricted to the 3 point coordinates: (..., 3) -> (..., 4, 3)."""
-        q = np.asarray(q, dtype=float)
-        x, y, z = q[..., 0], q[..., 1], q[..., 2]
+    def projection_jacobian(self, p_cam: np.ndarray) -> np.ndarray:
+        """``dz/dp_cam = M dpi/dp_cam`` restricted to the 3 point coordinates: (..., 3) -> (..., 4, 3)."""
+        p_cam = np.asarray(p_cam, dtype=float)
+        x, y, z = p_cam[..., 0], p_cam[..., 1], p_cam[..., 2]
         iz, iz2 = 1.0 / z, 1.0 / (z * z)
-        J = np.zeros(q.shape[:-1] + (4, 3))
+        J = np.zeros(p_cam.shape[:-1] + (4, 3))
         J[..., 0, 0] = self.fsu * iz
         J[..., 0, 2] = -self.fsu * x * iz2
         J[..., 1, 1] = self.fsv * iz
@@ -73,19 +74,20 @@ class StereoCamera:
         """Predicted pixels and Jacobians for landmarks (N, 3) seen from one pose.
 
         Returns ``z`` (N, 4), ``H_pose = dz/ddxi`` (N, 4, 6) for ``T = mu exp(dxi^)`` and
-        ``H_landmark = dz/dm`` (N, 4, 3). With ``s = T^-1 m`` (IMU frame):
-        ``dq/ddxi = -[R_ci, 0] s_odot = -R_ci [I, -s^]`` and ``dq/dm = R_ci R^T``.
+        ``H_landmark = dz/dm_world`` (N, 4, 3). With ``p_imu = world_T_imu^-1 m_world``:
+        ``dp_cam/ddxi = -[cam_R_imu, 0] p_imu_odot = -cam_R_imu [I, -p_imu^]`` and
+        ``dp_cam/dm_world = cam_R_imu world_R_imu^T``.
         """
         m_world = np.atleast_2d(m_world)
         imu_T_world = se3.inverse(world_T_imu)
-        s = se3.transform_points(imu_T_world, m_world)
-        q = se3.transform_points(self.cam_T_imu, s)
-        dz_dq = self.projection_jacobian(q)
-        R_ci = self.cam_T_imu[:3, :3]
-        dq_dxi = -np.einsum("ij,njk->nik", R_ci, se3.odot(s)[:, :3, :])
-        H_pose = dz_dq @ dq_dxi
-        H_landmark = dz_dq @ (R_ci @ imu_T_world[:3, :3])
-        return self.project_camera(q), H_pose, H_landmark
+        p_imu = se3.transform_points(imu_T_world, m_world)
+        p_cam = se3.transform_points(self.cam_T_imu, p_imu)
+        dz_dp = self.projection_jacobian(p_cam)
+        cam_R_imu = self.cam_T_imu[:3, :3]
+        dp_dxi = -np.einsum("ij,njk->nik", cam_R_imu, se3.odot(p_imu)[:, :3, :])
+        H_pose = dz_dp @ dp_dxi
+        H_landmark = dz_dp @ (cam_R_imu @ imu_T_world[:3, :3])
+        return self.project_camera(p_cam), H_pose, H_landmark
 
     # --- triangulation ----------------------------------------------------------------------
 
@@ -104,7 +106,7 @@ class StereoCamera:
         return np.stack([(z[..., 0] - self.cu) * depth / self.fsu, (v - self.cv) * depth / self.fsv, depth], -1)
 
     def triangulation_jacobian(self, z: np.ndarray) -> np.ndarray:
-        """``d q / d z`` (..., 3, 4) of :meth:`triangulate_camera`."""
+        """``dp_cam / dz`` (..., 3, 4) of :meth:`triangulate_camera`."""
         z = np.asarray(z, dtype=float)
         d = self.disparity(z)
         fb = self.fsu * self.baseline
@@ -125,22 +127,23 @@ class StereoCamera:
     def triangulate(self, world_T_imu: np.ndarray, z: np.ndarray, pixel_var: float, pose_cov: np.ndarray | None = None):
         """World points (N, 3) from pixels (N, 4) seen at ``world_T_imu``, and their covariances.
 
-        ``m = T imu_T_cam q(z)``; ``Sigma_m = G Sigma_z G^T (+ Hx Sigma_T Hx^T)`` with
-        ``G = R_wc dq/dz`` and, when ``pose_cov`` (6x6, right perturbation) is given,
-        ``Hx = dm/ddxi = R [I, -s^]`` for ``s = imu_T_cam q``. Returns ``m`` (N, 3), ``Sigma_m``
-        (N, 3, 3) and ``Hx`` (N, 3, 6) (the cross-covariance with the pose is ``Hx Sigma_T``).
+        ``m_world = world_T_imu imu_T_cam p_cam(z)``; ``Sigma_m = J Sigma_z J^T (+ Hx Sigma_T Hx^T)`` with
+        ``J = world_R_cam dp_cam/dz`` and, when ``pose_cov`` (6x6, right perturbation) is given,
+        ``Hx = dm_world/ddxi = world_R_imu [I, -p_imu^]`` for ``p_imu = imu_T_cam p_cam``. Returns
+        ``m_world`` (N, 3), ``Sigma_m`` (N, 3, 3) and ``Hx`` (N, 3, 6) (the cross-covariance with the
+        pose is ``Hx Sigma_T``).
         """
         z = np.atleast_2d(z)
-        q = self.triangulate_camera(z)
-        s = se3.transform_points(self.imu_T_cam, q)
-        m = se3.transform_points(world_T_imu, s)
-        R_wc = world_T_imu[:3, :3] @ self.imu_T_cam[:3, :3]
-        G = np.einsum("ij,njk->nik", R_wc, self.triangulation_jacobian(z))
-        cov = pixel_var * G @ np.swapaxes(G, -1, -2)
-        Hx = np.einsum("ij,njk->nik", world_T_imu[:3, :3], se3.odot(s)[:, :3, :])
+        p_cam = self.triangulate_camera(z)
+        p_imu = se3.transform_points(self.imu_T_cam, p_cam)
+        m_world = se3.transform_points(world_T_imu, p_imu)
+        world_R_cam = world_T_imu[:3, :3] @ self.imu_T_cam[:3, :3]
+        J = np.einsum("ij,njk->nik", world_R_cam, self.triangulation_jacobian(z))
+        cov = pixel_var * J @ np.swapaxes(J, -1, -2)
+        Hx = np.einsum("ij,njk->nik", world_T_imu[:3, :3], se3.odot(p_imu)[:, :3, :])
         if pose_cov is not None:
             cov = cov + Hx @ pose_cov @ np.swapaxes(Hx, -1, -2)
-        return m, cov, Hx
+        return m_world, cov, Hx
 
     def depth(self, z: np.ndarray) -> np.ndarray:
         """Triangulated depth ``fsu b / (uL - uR)`` [m]; ``inf`` where the disparity is not positive."""

@@ -1,37 +1,13 @@
-"""Shared fixtures: small synthetic drives with ground truth, the real data when it is present, and
-an independent matrix exponential."""
+"""Shared fixtures: small synthetic drives with ground truth (the shared oracles are in helpers.py)."""
 
 from __future__ import annotations
 
-from pathlib import Path
+from dataclasses import replace
+from unittest import mock
 
 import numpy as np
 import pytest
-
 from vislam.core.datasets import synthetic
-
-SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-
-
-def expm(A, terms=40):
-    """Matrix exponential by scaling and squaring of the Taylor series (independent of the closed forms)."""
-    s = max(0, int(np.ceil(np.log2(max(np.linalg.norm(A), 1e-12)))) + 4)
-    A = A / 2**s
-    out, term = np.eye(len(A)), np.eye(len(A))
-    for k in range(1, terms):
-        term = term @ A / k
-        out = out + term
-    for _ in range(s):
-        out = out @ out
-    return out
-
-
-def real_file(name: str) -> Path:
-    """A file of ../shared/data, or a clean skip when the folder (or file) is absent."""
-    path = SHARED_DATA / name
-    if not path.is_file():
-        pytest.skip(f"real dataset {name} not available (expected in {SHARED_DATA})")
-    return path
 
 
 @pytest.fixture(scope="session")
@@ -45,3 +21,16 @@ def noise_free_drive():
     """The small drive without pixel noise, velocity noise or bias: the truth is a fixed point."""
     cfg = synthetic.preset("small", pixel_sigma=0.0, velocity_noise_density=(0.0,) * 6, velocity_bias=(0.0,) * 6)
     return synthetic.generate(cfg, name="noise-free")
+
+
+@pytest.fixture(scope="session")
+def rigid_noise_free_drive():
+    """The noise-free drive with the KITTI extrinsic's rotation made orthonormal (as given it is off by
+    1.4e-7, so projection and triangulation disagree by ~3e-5 px and the truth is not a fixed point)."""
+    cam = synthetic.kitti_camera()
+    U, _, Vt = np.linalg.svd(cam.cam_T_imu[:3, :3])
+    cam_T_imu = cam.cam_T_imu.copy()
+    cam_T_imu[:3, :3] = U @ Vt
+    cfg = synthetic.preset("small", pixel_sigma=0.0, velocity_noise_density=(0.0,) * 6, velocity_bias=(0.0,) * 6)
+    with mock.patch.object(synthetic, "kitti_camera", lambda: replace(cam, cam_T_imu=cam_T_imu)):
+        return synthetic.generate(cfg, name="noise-free-rigid")

@@ -5,7 +5,6 @@ import re
 
 import numpy as np
 import pytest
-
 from vislam.bench import files, metrics
 from vislam.bench.cli import main
 from vislam.core import datasets

@@ -4,11 +4,15 @@ known noise of synthetic drives."""
 import gtsam
 import numpy as np
 import pytest
-
 from vislam.bench.cli import main
 from vislam.core.datasets import synthetic
 from vislam.core.estimation import NoiseModel
-from vislam.smoothers.calibration import CalibrationConfig, _leverages, calibrate, robust_scale
+from vislam.smoothers.calibration import (
+    CalibrationConfig,
+    _leverages,
+    calibrate,
+    robust_scale,
+)
 from vislam.smoothers.graph import L, X
 
 

@@ -2,7 +2,6 @@
 
 import gtsam
 import numpy as np
-
 from vislam.core import se3
 from vislam.core.datasets.synthetic import kitti_camera
 

@@ -3,7 +3,6 @@
 import itertools
 
 import pytest
-
 from vislam.core import chi2
 
 

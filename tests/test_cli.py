@@ -7,12 +7,10 @@ import tomllib
 import gtsam
 import numpy as np
 import pytest
-
+from helpers import course_arrays, real_file
 from vislam.bench import files
 from vislam.bench.cli import main
-from conftest import real_file
 from vislam.core import datasets
-from test_datasets import course_arrays
 
 
 def run_cli(capsys, *argv):

@@ -20,7 +20,6 @@ from unittest import mock
 
 import numpy as np
 import pytest
-
 from vislam.bench import config, consistency, runner
 from vislam.bench.cli import main
 from vislam.core import datasets

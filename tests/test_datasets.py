@@ -2,31 +2,14 @@
 
 import numpy as np
 import pytest
-
-from conftest import real_file
+from helpers import course_arrays, dense, real_file
 from vislam.core import datasets, se3
-from vislam.core.datasets import DatasetError, course2021, course2025, npzio, synthetic
+from vislam.core.datasets import DatasetError, course2021, course2025, synthetic
 from vislam.core.extrinsic_check import check_extrinsic
 
 REAL = {  # name: (frames, features) from ../shared/data/README.md
     "0020.npz": (1104, 260), "0022.npz": (800, 3220), "0027.npz": (1106, 3950), "03.npz": (1010, 5105),
 }
-
-
-def dense(dataset):
-    return npzio.dense_features(dataset.observations, dataset.num_landmarks, slice(0, dataset.num_landmarks))
-
-
-def course_arrays(ds, **changes):
-    """The 2019/2020 layout of a dataset, written independently of our writer (dense, np.savez)."""
-    arrays = {
-        "time_stamps": ds.timestamps[None, :], "features": dense(ds),
-        "linear_velocity": ds.velocities[:, :3].T, "rotational_velocity": ds.velocities[:, 3:].T,
-        "K": np.array([[ds.camera.fsu, 0, ds.camera.cu], [0, ds.camera.fsv, ds.camera.cv], [0, 0, 1]]),
-        "b": np.array(ds.camera.baseline), "cam_T_imu": ds.camera.cam_T_imu,
-    }
-    arrays.update(changes)
-    return {k: v for k, v in arrays.items() if v is not None}
 
 
 def assert_same_data(a, b):

@@ -5,7 +5,6 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-
 from vislam.bench import config, metrics, runner
 from vislam.core.datasets import Observations, synthetic
 from vislam.filters.ekf import LINEARISATIONS

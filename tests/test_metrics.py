@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from vislam.bench import metrics
 from vislam.core import se3
 

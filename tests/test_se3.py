@@ -3,8 +3,7 @@
 import gtsam
 import numpy as np
 import pytest
-from conftest import expm
-
+from helpers import expm
 from vislam.core import se3
 
 rng = np.random.default_rng(7)

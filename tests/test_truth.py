@@ -3,10 +3,9 @@ and one-line errors for bad files."""
 
 import numpy as np
 import pytest
-
+from helpers import real_file
 from vislam.bench import files, metrics
 from vislam.bench.cli import main
-from conftest import real_file
 from vislam.core import se3
 from vislam.core.datasets import DatasetError, load, synthetic
 from vislam.core.datasets.truth import attach

@@ -2,7 +2,7 @@
 
 Writes the synthetic `large` preset once (a dense (4, M, T) float64 features member of ~1 GB,
 streamed), then loads it in a fresh process and reports wall time and peak RSS of that process, beside the\nbaseline of reading the dense array with ``np.load`` (also in a fresh process).
-Targets (issue 2): under 10 s and under 1.5 GB. Run: ``python bench/scripts/bench_load.py [--keep FILE]``.
+Targets: under 10 s and under 1.5 GB. Run: ``python bench/scripts/bench_load.py [--keep FILE]``.
 """
 
 from __future__ import annotations
