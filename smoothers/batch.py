@@ -7,10 +7,10 @@ import numpy as np
 
 from vislam.core.camera import StereoCamera
 from vislam.core.estimation import Estimate, NoiseModel
-from vislam.smoothers import graph as G
+from vislam.smoothers import factors
 from vislam.smoothers.config import BatchConfig, ISAM2Config
 from vislam.smoothers.frontend import GraphFrontEnd
-from vislam.smoothers.graph import L, X
+from vislam.smoothers.factors import L, X
 
 
 class BatchSmoother(GraphFrontEnd):
@@ -48,7 +48,7 @@ class BatchSmoother(GraphFrontEnd):
     def result(self, marginal_ids=None) -> Estimate:
         if self._k < 0:
             raise ValueError("no frame processed")
-        sol = G.solve_batch(self.graph, self.initial, self.batch.method, self.batch.max_iterations)
+        sol = factors.solve_batch(self.graph, self.initial, self.batch.method, self.batch.max_iterations)
         world_T_imu = np.array([sol.atPose3(X(j)).matrix() for j in range(self._k + 1)])
         lm = {lid: sol.atPoint3(L(lid)) for lid in self._landmarks}
         covs = {}

@@ -1,7 +1,7 @@
 """The noise model fitted from the data alone: variance-component estimation over windowed smoother solves.
 
 The drive is cut into windows of ``CalibrationConfig.window`` frames. Each window is the smoother's
-own graph (:mod:`vislam.smoothers.graph`): a Pose3 per frame, a ``BetweenFactorPose3`` per step with
+own graph (:mod:`vislam.smoothers.factors`): a Pose3 per frame, a ``BetweenFactorPose3`` per step with
 ``W(tau) = tau diag(q)`` and a ``GenericStereoFactor3D`` per valid observation of a landmark seen at
 least twice in it (Huber on the stereo residual), its first pose held by a tight prior (the gauge).
 Each window is solved by Levenberg-Marquardt and linearised at its solution: whitened Jacobian
@@ -44,8 +44,8 @@ import numpy as np
 
 from vislam.core.datasets.base import Dataset
 from vislam.core.estimation import NoiseModel, motion_increment, repeated_rows
-from vislam.smoothers import graph as G
-from vislam.smoothers.graph import L, X
+from vislam.smoothers import factors
+from vislam.smoothers.factors import L, X
 
 MAD_TO_SIGMA = 1.4826  # sigma of a Gaussian / its median absolute deviation
 _GAUGE_SIGMA = 1e-6  # the prior holding each window's first pose
@@ -153,21 +153,21 @@ def _graph(w: _Window, noise: NoiseModel, huber_k: float) -> tuple[gtsam.Nonline
     g = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     pose = np.eye(4)
-    g.add(gtsam.PriorFactorPose3(X(w.start), G.pose3(pose), gtsam.noiseModel.Isotropic.Sigma(6, _GAUGE_SIGMA)))
+    g.add(gtsam.PriorFactorPose3(X(w.start), factors.pose3(pose), gtsam.noiseModel.Isotropic.Sigma(6, _GAUGE_SIGMA)))
     poses = {w.start: pose}
     for k in range(w.start + 1, w.stop):
         tau = float(ds.timestamps[k] - ds.timestamps[k - 1])
         u = noise.corrected(ds.velocities[k - 1])
-        g.add(G.between_factor(k, u, tau, noise))
+        g.add(factors.between_factor(k, u, tau, noise))
         pose = pose @ motion_increment(u, tau)
         poses[k] = pose
-    stereo = G.StereoFactory(ds.camera, noise.pixel_sigma, huber_k)
+    stereo = factors.StereoFactory(ds.camera, noise.pixel_sigma, huber_k)
     for k, lid, z in zip(w.frames, w.ids, w.z):
         g.add(stereo(int(k), int(lid), z))
     if w.values is not None:
         return g, w.values
     for k, T in poses.items():
-        values.insert(X(k), G.pose3(T))
+        values.insert(X(k), factors.pose3(T))
     first = np.unique(w.ids, return_index=True)[1]
     world_T_cam = np.array([poses[int(k)] for k in w.frames[first]]) @ ds.camera.imu_T_cam
     q = ds.camera.triangulate_camera(w.z[first])
@@ -207,7 +207,7 @@ def _studentised(w: _Window, noise: NoiseModel, cfg: CalibrationConfig):
     """Solve one window; its between residuals (n-1, 6) in our axis order with their leverages, the
     between residuals in per-second units, and the stereo residuals (3 n,) with leverages."""
     g, initial = _graph(w, noise, cfg.huber_k)
-    sol = G.solve_batch(g, initial, "lm", cfg.lm_iterations, 1e-6, 1e-9)
+    sol = factors.solve_batch(g, initial, "lm", cfg.lm_iterations, 1e-6, 1e-9)
     w.values = sol
     rows = 6 + 6 * (w.stop - w.start - 1) + 3 * w.ids.size
     r, h = _leverages(g.linearize(sol), rows)

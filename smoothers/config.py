@@ -80,7 +80,7 @@ class ISAM2Config:
 
 @dataclass(frozen=True)
 class BatchConfig:
-    """The batch solve of `vislam.smoothers.batch.BatchSmoother` (see `vislam.smoothers.graph.solve_batch`)."""
+    """The batch solve of `vislam.smoothers.batch.BatchSmoother` (see `vislam.smoothers.factors.solve_batch`)."""
 
     method: str = "lm"  # "lm" (diagonal damping) or "dogleg"
     max_iterations: int = 100

@@ -11,8 +11,8 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from vislam.smoothers import graph as G
-from vislam.smoothers.graph import L, X
+from vislam.smoothers import factors
+from vislam.smoothers.factors import L, X
 
 
 class FixedLag:
@@ -52,19 +52,19 @@ class FixedLag:
                          for j in range(num_poses)])
 
 
-def marginal_factors(factors: list[gtsam.NonlinearFactor], drop: set[int],
+def marginal_factors(leaving: list[gtsam.NonlinearFactor], drop: set[int],
                      estimates: dict[int, np.ndarray]) -> list[gtsam.LinearContainerFactor]:
-    """The marginal of ``factors`` on their variables outside ``drop``: the graph linearised at
+    """The marginal of the ``leaving`` factors on their variables outside ``drop``: the graph linearised at
     ``estimates``, ``drop`` eliminated (Schur complement), one ``LinearContainerFactor`` per remaining
     Gaussian factor. Raises ``RuntimeError`` when the elimination fails."""
     graph = gtsam.NonlinearFactorGraph()
-    for f in factors:
+    for f in leaving:
         graph.add(f)
-    _, remaining = graph.linearize(G.values_at(estimates, graph.keyVector())).eliminatePartialMultifrontal(
+    _, remaining = graph.linearize(factors.values_at(estimates, graph.keyVector())).eliminatePartialMultifrontal(
         gtsam.KeyVector(sorted(drop)))
     out = []
     for i in range(remaining.size()):
         factor = remaining.at(i)
         if factor is not None and len(factor.keys()) > 0:
-            out.append(gtsam.LinearContainerFactor(factor, G.values_at(estimates, factor.keys())))
+            out.append(gtsam.LinearContainerFactor(factor, factors.values_at(estimates, factor.keys())))
     return out

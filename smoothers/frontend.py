@@ -1,6 +1,6 @@
 """The graph both smoothers build, frame by frame: gating, landmark initialisation and factors.
 
-The graph (see :mod:`vislam.smoothers.graph`): a Pose3 ``X(k) = world_T_imu`` per frame, a prior on
+The graph (see :mod:`vislam.smoothers.factors`): a Pose3 ``X(k) = world_T_imu`` per frame, a prior on
 ``X(0)``, one ``BetweenFactorPose3`` per step with the EKF's ``W(tau)``, and one
 ``GenericStereoFactor3D`` per accepted stereo observation of landmark ``L(id)``.
 
@@ -20,9 +20,9 @@ import numpy as np
 from vislam.core import chi2
 from vislam.core.camera import StereoCamera
 from vislam.core.estimation import DelayedInitialisation, Estimate, Frame, NoiseModel, motion_increment, repeated_rows
-from vislam.smoothers import graph as G
+from vislam.smoothers import factors
 from vislam.smoothers.config import ISAM2Config
-from vislam.smoothers.graph import L, X
+from vislam.smoothers.factors import L, X
 
 COUNTERS = (
     "frames",
@@ -61,7 +61,7 @@ class GraphFrontEnd:
     def __init__(self, camera: StereoCamera, world_T_imu0: np.ndarray, noise: NoiseModel, config: ISAM2Config):
         self.camera, self.noise, self.config = camera, noise, config
         self.world_T_imu0 = np.asarray(world_T_imu0, dtype=float).copy()
-        self.stereo = G.StereoFactory(camera, noise.pixel_sigma, config.huber_k)
+        self.stereo = factors.StereoFactory(camera, noise.pixel_sigma, config.huber_k)
         p = config.reprojection_probability
         self._reprojection_gate = None if p is None else chi2.quantile(p, 4)
         self._initialisation = DelayedInitialisation(camera, noise.init_max_depth)
@@ -102,12 +102,12 @@ class GraphFrontEnd:
         values = gtsam.Values()
         if k == 0:
             world_T_imu = self.world_T_imu0
-            motion = [G.prior_factor(world_T_imu, self.noise)]
+            motion = [factors.prior_factor(world_T_imu, self.noise)]
         else:
             u = self.noise.corrected(frame.u)
             world_T_imu = self._pose_estimate(k - 1) @ motion_increment(u, frame.tau)
-            motion = [G.between_factor(k, u, frame.tau, self.noise)]
-        values.insert(X(k), G.pose3(world_T_imu))
+            motion = [factors.between_factor(k, u, frame.tau, self.noise)]
+        values.insert(X(k), factors.pose3(world_T_imu))
 
         stereo: list[tuple[int, gtsam.NonlinearFactor]] = []
         new_ids: list[int] = []

@@ -16,11 +16,11 @@ import numpy as np
 from vislam.core import se3
 from vislam.core.camera import StereoCamera
 from vislam.core.estimation import Estimate, NoiseModel
-from vislam.smoothers import graph as G
+from vislam.smoothers import factors
 from vislam.smoothers.config import ISAM2Config
 from vislam.smoothers.fixed_lag import FixedLag, marginal_factors
 from vislam.smoothers.frontend import GraphFrontEnd
-from vislam.smoothers.graph import L, X
+from vislam.smoothers.factors import L, X
 from vislam.smoothers.ledger import FactorLedger
 
 
@@ -132,11 +132,11 @@ class ISAM2Smoother(GraphFrontEnd):
     def _snapshot(self, new_values: gtsam.Values | None) -> None:
         """Refresh the estimate cache from the (possibly broken) ISAM2 object, then add ``new_values``."""
         try:
-            self._cache.update(G.estimates_of(self.isam.calculateEstimate()))
+            self._cache.update(factors.estimates_of(self.isam.calculateEstimate()))
         except RuntimeError:
             pass  # keep the cache: the poses and landmarks touched by the last good updates
         if new_values is not None:
-            self._cache.update(G.estimates_of(new_values))
+            self._cache.update(factors.estimates_of(new_values))
 
     def _drop_landmark(self, lid: int) -> None:
         self.stats["dropped_factors"] += self._ledger.remove_landmark(lid)
@@ -171,8 +171,8 @@ class ISAM2Smoother(GraphFrontEnd):
         self.stats["recoveries"] += 1
         self._snapshot(new_values)
         for attempt in range(self.config.max_recovery_attempts):
-            key = G.key_from_error(str(exc))
-            kind, index = G.key_kind(key) if key is not None else (None, -1)
+            key = factors.key_from_error(str(exc))
+            kind, index = factors.key_kind(key) if key is not None else (None, -1)
             if kind == "l" and index in self._landmarks:
                 self._drop_landmark(index)
             elif attempt > 0 or kind is not None:
@@ -220,7 +220,7 @@ class ISAM2Smoother(GraphFrontEnd):
             keys.update(f.keys())
         self.isam = gtsam.ISAM2(self._params)
         self._held = None
-        self.isam.update(graph, G.values_at(self._cache, keys))
+        self.isam.update(graph, factors.values_at(self._cache, keys))
 
     # -- bounded memory --------------------------------------------------------------------
     def _marginalize(self, k: int) -> None:

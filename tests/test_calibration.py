@@ -13,7 +13,7 @@ from vislam.smoothers.calibration import (
     calibrate,
     robust_scale,
 )
-from vislam.smoothers.graph import L, X
+from vislam.smoothers.factors import L, X
 
 
 def test_leverages_equal_the_dense_hat_matrix():

@@ -9,7 +9,7 @@ from vislam.core import se3
 from vislam.core.datasets import synthetic
 from vislam.core.estimation import Frame, NoiseModel, frames
 from vislam.filters.prediction import DeadReckoning, motion
-from vislam.smoothers import graph as G
+from vislam.smoothers import factors
 from vislam.smoothers.batch import BatchSmoother
 from vislam.smoothers.config import ISAM2Config
 from vislam.smoothers.isam2 import ISAM2Smoother
@@ -43,9 +43,9 @@ def test_tangent_order_round_trips_and_matches_pose3_retract():
         np.testing.assert_array_equal(g[:3], xi[3:])  # GTSAM: rotation first
         T = se3.exp(RNG.normal(size=6))
         # GTSAM's Pose3 retract / Expmap is the right perturbation of the EKF: T exp(xi^).
-        np.testing.assert_allclose(G.pose3(T).retract(g).matrix(), T @ se3.exp(xi), atol=1e-10)
+        np.testing.assert_allclose(factors.pose3(T).retract(g).matrix(), T @ se3.exp(xi), atol=1e-10)
         np.testing.assert_allclose(gtsam.Pose3.Expmap(g).matrix(), se3.exp(xi), atol=1e-10)
-        np.testing.assert_allclose(se3.from_gtsam_tangent(gtsam.Pose3.Logmap(G.pose3(se3.exp(xi)))), xi, atol=1e-9)
+        np.testing.assert_allclose(se3.from_gtsam_tangent(gtsam.Pose3.Logmap(factors.pose3(se3.exp(xi)))), xi, atol=1e-9)
     A = RNG.normal(size=(6, 6))
     P = A @ A.T
     Pg = se3.covariance_to_gtsam(P)
@@ -60,19 +60,19 @@ def test_between_covariance_is_the_ekf_process_noise():
     us = [np.array([8.0, 0.1, -0.2, 0.02, -0.01, 0.3]), np.array([6.0, 0.0, 0.1, -0.03, 0.02, -0.2])]
     taus = [0.1, 0.25]
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    graph.add(G.prior_factor(T0, noise))
-    values.insert(G.X(0), G.pose3(T0))
+    graph.add(factors.prior_factor(T0, noise))
+    values.insert(factors.X(0), factors.pose3(T0))
     mu, P = T0, noise.prior_covariance
     for k, (u, tau) in enumerate(zip(us, taus), start=1):
-        graph.add(G.between_factor(k, u, tau, noise))
+        graph.add(factors.between_factor(k, u, tau, noise))
         mu, A = motion(mu, u, tau)
         P = A @ P @ A.T + noise.W(tau)
-        values.insert(G.X(k), G.pose3(mu))
+        values.insert(factors.X(k), factors.pose3(mu))
     marginals = gtsam.Marginals(graph, values)
-    P_gtsam = se3.covariance_from_gtsam(marginals.marginalCovariance(G.X(2)))
+    P_gtsam = se3.covariance_from_gtsam(marginals.marginalCovariance(factors.X(2)))
     np.testing.assert_allclose(P_gtsam, P, rtol=1e-9, atol=1e-14)
     # And the per-step noise model itself is W in GTSAM order.
-    factor = G.between_factor(1, us[0], taus[0], noise)
+    factor = factors.between_factor(1, us[0], taus[0], noise)
     sigmas = factor.noiseModel().sigmas()
     np.testing.assert_allclose(sigmas, np.sqrt(np.diag(se3.covariance_to_gtsam(noise.W(taus[0])))), rtol=1e-12)
 
@@ -80,19 +80,19 @@ def test_between_covariance_is_the_ekf_process_noise():
 def test_stereo_factor_uses_the_ekf_measurement_model(tiny_drive):
     """Zero residual at the truth (extrinsic, calibration, pixel order) and sigmas (s, s, s/sqrt 2)."""
     d = tiny_drive
-    factory = G.StereoFactory(d.camera, 2.0, huber_k=None)
+    factory = factors.StereoFactory(d.camera, 2.0, huber_k=None)
     np.testing.assert_allclose(factory.model.sigmas(), [2.0, 2.0, 2.0 / np.sqrt(2.0)])
     values = gtsam.Values()
-    values.insert(G.X(5), G.pose3(d.gt_world_T_imu[5]))
+    values.insert(factors.X(5), factors.pose3(d.gt_world_T_imu[5]))
     ids, _ = d.observations.frame(5)
     for lid in ids[:10]:
         m = d.gt_landmarks[lid]
         z = d.camera.project(d.gt_world_T_imu[5], m)
-        values.insert(G.L(lid), m)
+        values.insert(factors.L(lid), m)
         np.testing.assert_allclose(factory(5, lid, z).unwhitenedError(values), 0.0, atol=1e-5)
         z_off = z + np.array([1.0, 0.0, 0.0, 0.0])
         np.testing.assert_allclose(factory(5, lid, z_off).unwhitenedError(values), [-1.0, 0.0, 0.0], atol=1e-5)
-    robust = G.StereoFactory(d.camera, 1.0, huber_k=2.8).model
+    robust = factors.StereoFactory(d.camera, 1.0, huber_k=2.8).model
     assert isinstance(robust, gtsam.noiseModel.Robust)
     assert not isinstance(factory.model, gtsam.noiseModel.Robust)
 
@@ -120,14 +120,14 @@ def test_isam2_equals_the_batch_solve_on_the_same_graph(tiny_drive):
     d = tiny_drive
     sm = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), _converged_config()), d)
     est = sm.result()
-    batch = G.solve_batch(sm.graph(), sm.values(), "lm")
-    poses = np.array([batch.atPose3(G.X(k)).matrix() for k in range(d.num_frames)])
+    batch = factors.solve_batch(sm.graph(), sm.values(), "lm")
+    poses = np.array([batch.atPose3(factors.X(k)).matrix() for k in range(d.num_frames)])
     np.testing.assert_allclose(est.smoothed_world_T_imu, poses, atol=1e-6)
-    points = np.array([batch.atPoint3(G.L(i)) for i in est.landmark_ids])
+    points = np.array([batch.atPoint3(factors.L(i)) for i in est.landmark_ids])
     np.testing.assert_allclose(est.landmarks, points, atol=1e-6)
     # Dogleg reaches the same optimum.
-    dogleg = G.solve_batch(sm.graph(), sm.values(), "dogleg")
-    np.testing.assert_allclose(np.array([dogleg.atPose3(G.X(k)).matrix() for k in range(d.num_frames)]), poses, atol=1e-6)
+    dogleg = factors.solve_batch(sm.graph(), sm.values(), "dogleg")
+    np.testing.assert_allclose(np.array([dogleg.atPose3(factors.X(k)).matrix() for k in range(d.num_frames)]), poses, atol=1e-6)
 
 
 def test_batch_smoother_matches_isam2(tiny_drive):
@@ -151,7 +151,7 @@ def test_marginal_covariance_equals_gtsam_marginals(tiny_drive):
     marginals = gtsam.Marginals(sm.graph(), sm.isam.getLinearizationPoint())
     for lid in asked:
         j = int(np.flatnonzero(est.landmark_ids == lid)[0])
-        np.testing.assert_allclose(est.landmark_cov[j], marginals.marginalCovariance(G.L(lid)), rtol=1e-6, atol=1e-12)
+        np.testing.assert_allclose(est.landmark_cov[j], marginals.marginalCovariance(factors.L(lid)), rtol=1e-6, atol=1e-12)
         assert np.all(np.linalg.eigvalsh(est.landmark_cov[j]) > 0)
     others = ~np.isin(est.landmark_ids, asked)
     assert np.all(np.isnan(est.landmark_cov[others]))
@@ -329,8 +329,8 @@ def test_default_config_is_within_ten_percent_of_the_batch_optimum(seed):
     d = synthetic.generate(synthetic.preset("small", seed=seed))
     sm = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config()), d)
     est = sm.result()
-    batch = G.solve_batch(sm.graph(), sm.values(), "lm")
-    optimum = np.array([batch.atPose3(G.X(k)).matrix() for k in range(d.num_frames)])
+    batch = factors.solve_batch(sm.graph(), sm.values(), "lm")
+    optimum = np.array([batch.atPose3(factors.X(k)).matrix() for k in range(d.num_frames)])
     assert _ate(est.smoothed_world_T_imu, d.gt_world_T_imu) <= 1.1 * _ate(optimum, d.gt_world_T_imu)
 
 
@@ -340,6 +340,6 @@ def test_online_is_each_pose_right_after_its_frame_and_smoothed_is_the_end(tiny_
     upto = ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config())
     for frame in list(frames(d))[: k + 1]:
         upto.process(frame)
-    np.testing.assert_allclose(est.world_T_imu[k], upto.isam.calculateEstimatePose3(G.X(k)).matrix(), atol=1e-12)
+    np.testing.assert_allclose(est.world_T_imu[k], upto.isam.calculateEstimatePose3(factors.X(k)).matrix(), atol=1e-12)
     assert np.abs(est.smoothed_world_T_imu[k] - est.world_T_imu[k]).max() > 1e-4  # later frames moved it
     np.testing.assert_allclose(est.smoothed_world_T_imu[-1], est.world_T_imu[-1], atol=0.05)
