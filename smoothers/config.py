@@ -63,10 +63,12 @@ class ISAM2Config:
             positive_or_none(name)
         if self.reprojection_probability is not None:
             chi2.quantile(self.reprojection_probability, 4)  # validates the range
-        if self.relinearize_threshold < 0 or self.reprojection_floor_px < 0 or self.min_depth < 0:
-            raise ValueError("relinearize_threshold, reprojection_floor_px and min_depth must be >= 0")
-        if min(self.relinearize_skip, self.marginalize_every, self.max_recovery_attempts) < 1:
-            raise ValueError("relinearize_skip, marginalize_every and max_recovery_attempts must be >= 1")
+        for name in ("relinearize_threshold", "reprojection_floor_px", "min_depth"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        for name in ("relinearize_skip", "marginalize_every", "max_recovery_attempts"):
+            if not getattr(self, name) >= 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
         if self.final_updates < 0:
             raise ValueError(f"final_updates must be >= 0, got {self.final_updates}")
 

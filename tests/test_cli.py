@@ -133,6 +133,10 @@ def test_console_entry_point_has_no_traceback(tmp_path):
     ("[noise]\npixel_sigma = 0\n", "pixel_sigma"),
     ("[isam2]\nfixed_lag = 1\n", "fixed_lag"),
     ("[isam2]\nfactorization = 'LU'\n", "factorization"),
+    ("[isam2]\nmin_depth = -1\n", "min_depth must be >= 0"),
+    ("[isam2]\nmarginalize_every = 0\n", "marginalize_every must be >= 1"),
+    ("[isam2]\nbatch_method = 'lm'\n", "moved: [batch] method"),
+    ("[batch]\nmethod = 'gn'\n", "method"),
 ])
 def test_bad_config_is_one_line_exit_2(tmp_path, capsys, toml, message):
     cfg = tmp_path / "c.toml"
@@ -157,3 +161,9 @@ def test_run_json_is_strict_and_records_the_mode(tmp_path, capsys):
     summary = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard JSON constant {c}"))
     assert summary["mode"] == "mapping" and summary["config"]["ekf"]["mode"] == "mapping"
     assert tomllib.loads((out / "config.toml").read_text())["ekf"]["mode"] == "mapping"
+
+
+def test_backend_choices_are_the_runners():
+    from vislam.bench import cli, runner
+
+    assert set(cli.BACKENDS) == set(runner.BACKENDS)
