@@ -84,6 +84,7 @@ def backend_metrics(dataset: Dataset, result: runner.RunResult) -> dict:
     out = {
         "runtime_s": result.runtime_s,
         "frame_ms": runner.frame_ms(result.frame_seconds),
+        "scaling": runner.scaling(result.frame_seconds, result.frame_rss_mb),
         "real_time_factor": dataset.duration / result.runtime_s if result.runtime_s > 0 else None,
         "peak_rss_mb": result.peak_rss_mb,
         "ate_m": None, "ate_se3_m": None, "rpe_m": None,

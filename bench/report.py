@@ -21,7 +21,7 @@ def _percent(fraction) -> str:
 
 def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:
     """(title, header, rows) of the report's tables."""
-    overview, backends, comp = [], [], []
+    overview, backends, comp, growth = [], [], [], []
     for name, d in summary["datasets"].items():
         overview.append([name, d["release"], _f(d["frames"]), _f(d["landmarks"]), _f(d["observations"]),
                          _f(d["duration_s"]), d["ground_truth"] or "none", _f(d.get("feature_stride", 1))])
@@ -30,6 +30,9 @@ def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:
                              _f(m.get("nees_mean")), _f(m.get("nis_per_dof")), _f(m["runtime_s"]), _f(m["frame_ms"]["median"]), _f(m["frame_ms"]["p95"]),
                              _f(m["frame_ms"]["max"]), _f(m["real_time_factor"]), _f(m["peak_rss_mb"], 4),
                              _f(m["landmarks"])])
+            g = m.get("scaling", {})
+            growth.append([name, b, _f(g.get("frame_ms_first_tenth")), _f(g.get("frame_ms_last_tenth")),
+                           _f(g.get("time_growth")), _f(g.get("rss_mb_first_tenth"), 4), _f(g.get("rss_mb_last_tenth"), 4)])
         c = d["comparison"]
         comp.append([name, _f(c["traj_rmse_m"]), _f(c["traj_max_m"]), _f(c["d2_median"]), _f(c["d2_p95"]),
                      _f(c["landmark_median_m"]), _percent(c["landmark_within_3sigma"]), _f(c["common_landmarks"])])
@@ -39,6 +42,9 @@ def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:
         ("Backends", ["dataset", "backend", "ATE 4-DoF [m]", "ATE SE(3) [m]", "ATE smoothed [m]", "RPE [m]", "NEES",
                       "NIS/dof", "runtime [s]",
                       "median [ms]", "p95 [ms]", "max [ms]", "real-time ×", "peak RSS [MB]", "landmarks"], backends),
+        ("Scaling: first against last tenth of the drive", ["dataset", "backend", "ms/frame, first tenth",
+                                                             "ms/frame, last tenth", "growth ×", "RSS first tenth [MB]",
+                                                             "RSS last tenth [MB]"], growth),
         ("EKF vs iSAM2 (online)", ["dataset", "traj RMSE [m]", "traj max [m]", "pose d² median", "pose d² p95",
                                    "landmark median [m]", "landmarks d²≤9", "common landmarks"], comp),
     ]

@@ -32,7 +32,7 @@ BACKENDS = {
     "deadreckon": lambda ds, cfg: DeadReckoning(ds.initial_world_T_imu, cfg.noise),
     # cfg.ekf.mode picks the mode; a dataset knows each landmark's last sighting (no re-initialisations)
     "ekf": lambda ds, cfg: EKF(ds.camera, ds.initial_world_T_imu, cfg.noise, cfg.ekf, ds.last_sightings()),
-    "isam2": lambda ds, cfg: ISAM2Smoother(ds.camera, ds.initial_world_T_imu, cfg.noise, cfg.isam2, ds.last_sightings()),
+    "isam2": lambda ds, cfg: ISAM2Smoother(ds.camera, ds.initial_world_T_imu, cfg.noise, cfg.isam2),
     "batch": lambda ds, cfg: BatchSmoother(ds.camera, ds.initial_world_T_imu, cfg.noise, cfg.isam2, cfg.batch),
 }
 
@@ -45,7 +45,8 @@ class RunResult:
     runtime_s: float
     peak_rss_mb: float
     frame_failures: int = 0
-    label: str = ""  # names the run's files; the backend unless a bench runs one backend twice
+    label: str = ""
+    frame_rss_mb: np.ndarray | None = None  # resident set size after each frame  # names the run's files; the backend unless a bench runs one backend twice
 
 
 @dataclass(frozen=True)
@@ -77,6 +78,7 @@ def run(dataset: Dataset, backend: str, config: RunConfig, progress: bool | None
     estimator = BACKENDS[backend](dataset, config)
     show = sys.stderr.isatty() if progress is None else progress
     seconds = np.zeros(dataset.num_frames)
+    rss = np.zeros(dataset.num_frames)
     failures = 0
     start = time.perf_counter()
     stream = tqdm(frames(dataset), total=dataset.num_frames, desc=f"{dataset.name} {backend}", unit="frame",
@@ -90,13 +92,14 @@ def run(dataset: Dataset, backend: str, config: RunConfig, progress: bool | None
             failures += 1
             log.warning("%s %s: frame %d failed (%s); continuing", dataset.name, backend, frame.k, exc)
         seconds[frame.k] = time.perf_counter() - t0
+        rss[frame.k] = rss_mb()
     if backend in ("isam2", "batch") and marginal_ids is not None:
         estimate = estimator.result(marginal_ids=marginal_ids)
     else:
         estimate = estimator.result()
     runtime = time.perf_counter() - start
     warn_if_gated(dataset.name, backend, estimate.stats)
-    return RunResult(backend, estimate, seconds, runtime, peak_rss_mb(), failures, label=label or backend)
+    return RunResult(backend, estimate, seconds, runtime, peak_rss_mb(), failures, label=label or backend, frame_rss_mb=rss)
 
 
 GATED_WARNING = 0.2  # fraction of observations rejected by an outlier gate that suggests a wrong noise model
@@ -109,6 +112,27 @@ def warn_if_gated(name: str, backend: str, stats: dict) -> None:
     if total and gated / total > GATED_WARNING:
         log.warning("%s %s: the outlier gate rejected %.0f%% of the observations; the noise model looks too tight "
                     "for this data (fit one with vislam calibrate)", name, backend, 100 * gated / total)
+
+
+def rss_mb() -> float:
+    """Resident set size of this process now (``/proc/self/statm``, pages in RAM; 0 where there is no /proc)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * resource.getpagesize() / 2**20
+    except OSError:
+        return 0.0
+
+
+def scaling(seconds: np.ndarray, rss: np.ndarray | None) -> dict:
+    """Growth over the drive, first tenth of the frames against the last: mean time per frame (ms) and
+    their ratio (flat cost: ~1), and the mean resident memory (MB) with its growth."""
+    n = max(1, len(seconds) // 10)
+    first, last = 1e3 * float(np.mean(seconds[:n])), 1e3 * float(np.mean(seconds[-n:]))
+    out = {"frame_ms_first_tenth": first, "frame_ms_last_tenth": last, "time_growth": last / first if first > 0 else None}
+    if rss is not None and np.any(rss > 0):
+        out.update(rss_mb_first_tenth=float(np.mean(rss[:n])), rss_mb_last_tenth=float(np.mean(rss[-n:])),
+                   rss_growth_mb=float(np.mean(rss[-n:]) - np.mean(rss[:n])))
+    return out
 
 
 def frame_ms(seconds: np.ndarray) -> dict:
@@ -124,6 +148,7 @@ def run_summary(dataset: Dataset, result: RunResult, config: RunConfig) -> dict:
         "mode": config.ekf.mode if result.backend == "ekf" else result.backend,
         "runtime_s": result.runtime_s,
         "frame_ms": frame_ms(result.frame_seconds),
+        "scaling": scaling(result.frame_seconds, result.frame_rss_mb),
         "real_time_factor": dataset.duration / result.runtime_s if result.runtime_s > 0 else None,
         "peak_rss_mb": result.peak_rss_mb,
         "frame_failures": result.frame_failures,

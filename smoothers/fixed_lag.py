@@ -1,9 +1,11 @@
 """Bounded memory for the iSAM2 smoother (``ISAM2Config.fixed_lag``).
 
 Every ``marginalize_every`` frames, poses older than the lag and the landmarks last seen before it
-(given ``last_sightings``, only those never seen again) are marginalised exactly, at the current
-linearisation point, into ``LinearContainerFactor``s on the remaining variables, and iSAM2 is
-rebuilt over the window. Their last estimates are kept for the smoothed outputs.
+are marginalised exactly, at the current linearisation point, into ``LinearContainerFactor``s on the
+remaining variables, and iSAM2 is rebuilt over the window. Their last estimates are kept for the
+smoothed outputs. A landmark seen again after it left becomes a new variable (the front end's), so
+every accepted observation is used and the window holds only what was seen within the lag: the cost
+per frame stays flat however often a drive comes back to old landmarks.
 """
 
 from __future__ import annotations
@@ -18,11 +20,8 @@ from vislam.smoothers.factors import L, X
 class FixedLag:
     """Which variables leave the window and when, and the last estimates of those that left."""
 
-    def __init__(self, lag: int | None, every: int, last_sightings: np.ndarray | None = None):
-        """``last_sightings`` (by landmark id, the last frame with a row of it, as a file dataset knows):
-        a landmark leaves only after its last sighting, so no later sighting is ignored."""
+    def __init__(self, lag: int | None, every: int):
         self.lag, self.every = lag, every
-        self.last_sightings = None if last_sightings is None else np.asarray(last_sightings, dtype=np.int64)
         self.first_live_pose = 0
         self.poses: dict[int, np.ndarray] = {}  # pose index -> its last world_T_imu
         self.landmarks: dict[int, np.ndarray] = {}  # landmark id -> its last point
@@ -31,11 +30,10 @@ class FixedLag:
         return self.lag is not None and k >= self.lag and k % self.every == 0
 
     def leaving(self, k: int, landmarks: dict[int, int]) -> tuple[range, list[int]]:
-        """The poses before ``k - lag + 1`` still live, and the live ``landmarks`` (id -> frame of
-        their latest sighting) last seen before it."""
+        """The poses before ``k - lag + 1`` still live, and the live ``landmarks`` (variable -> frame of
+        its latest sighting) last seen before it."""
         cut = k - self.lag + 1
-        old_lms = [lid for lid, last in landmarks.items()
-                   if last < cut and (self.last_sightings is None or self.last_sightings[lid] <= k)]
+        old_lms = [lid for lid, last in landmarks.items() if last < cut]
         return range(self.first_live_pose, max(cut, self.first_live_pose)), old_lms
 
     def freeze(self, poses: range, landmark_ids: list[int], estimates: dict[int, np.ndarray]) -> None:

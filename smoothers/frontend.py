@@ -24,6 +24,8 @@ from vislam.smoothers import factors
 from vislam.smoothers.config import ISAM2Config
 from vislam.smoothers.factors import L, X
 
+VARIABLES_BASE = 1 << 40  # new variables of re-sighted landmarks: above any dataset id (a Symbol holds 56 bits)
+
 COUNTERS = (
     "frames",
     "observations",  # stereo observations received
@@ -33,7 +35,7 @@ COUNTERS = (
     "behind_camera",  # existing landmark behind (or too close to) the camera at the predicted pose
     "gated_reprojection",  # existing landmark fails the predicted-reprojection chi-square test
     "ignored_dropped_landmark",  # observation of a landmark dropped by a recovery
-    "ignored_marginalized_landmark",  # observation of a landmark already marginalised (fixed lag)
+    "landmarks_reinitialised",  # fixed lag: a landmark seen again after it left the window, as a new variable
     "duplicate_observations",  # a second observation of one landmark in one frame
     "sightings_before_initialisation",  # NoiseModel.init_max_depth: sightings before a landmark may enter
     "dropped_factors",  # stereo factors removed by recoveries
@@ -67,7 +69,12 @@ class GraphFrontEnd:
         self._initialisation = DelayedInitialisation(camera, noise.init_max_depth)
         self.stats = {name: 0 for name in COUNTERS}
         self._k = -1
-        self._landmarks: dict[int, int] = {}  # live landmark id -> frame of its latest accepted sighting
+        # Variables: a landmark is the variable of its id, or (seen again after the fixed lag marginalised
+        # it) a new one, numbered from VARIABLES_BASE; every graph key and table here is by variable.
+        self._variable: dict[int, int] = {}  # landmark id -> its current variable, where not the id itself
+        self._landmark_of: dict[int, int] = {}  # variable -> landmark id, for the new variables
+        self._next_variable = VARIABLES_BASE
+        self._landmarks: dict[int, int] = {}  # live variable -> frame of its latest accepted sighting
         self._lm_cov: dict[int, np.ndarray] = {}  # triangulation covariance at first sighting (for the gate)
         self._dropped: set[int] = set()
         self._marginalized: set[int] = set()
@@ -120,19 +127,18 @@ class GraphFrontEnd:
             repeat = repeated_rows(ids, ok)
             self.stats["duplicate_observations"] += int(np.count_nonzero(repeat))
             existing_rows, new_rows = [], []
+            variables = [self._variable.get(int(i), int(i)) for i in ids]
             for row in np.flatnonzero(ok & ~repeat):
-                lid = int(ids[row])
-                if lid in self._landmarks:
+                var = variables[row]
+                if var in self._landmarks:
                     existing_rows.append(row)
-                elif lid in self._dropped:
+                elif var in self._dropped:
                     self.stats["ignored_dropped_landmark"] += 1
-                elif lid in self._marginalized:
-                    self.stats["ignored_marginalized_landmark"] += 1
                 else:
-                    new_rows.append(row)
+                    new_rows.append(row)  # (a marginalised one gets a new variable below)
             if existing_rows:
                 rows = np.array(existing_rows)
-                m = np.array([self._landmark_estimate(int(ids[r])) for r in rows])
+                m = np.array([self._landmark_estimate(variables[r]) for r in rows])
                 q = self.camera.world_to_camera(world_T_imu, m)
                 in_front = q[:, 2] > self.config.min_depth
                 self.stats["behind_camera"] += int(np.count_nonzero(~in_front))
@@ -140,15 +146,14 @@ class GraphFrontEnd:
                 if self._reprojection_gate is not None and np.any(in_front):
                     d2 = np.full(rows.size, np.inf)
                     d2[in_front] = self._reprojection_d2(world_T_imu, m[in_front], z[rows[in_front]],
-                                                         [int(ids[r]) for r in rows[in_front]], frame.tau)
+                                                         [variables[r] for r in rows[in_front]], frame.tau)
                     with np.errstate(divide="ignore", invalid="ignore"):
                         px = np.max(np.abs(self.camera.project_camera(q) - z[rows]), axis=1)
                     far = in_front & ~(d2 <= self._reprojection_gate) & ~(px <= self.config.reprojection_floor_px)
                     self.stats["gated_reprojection"] += int(np.count_nonzero(far))
                     accept &= ~far
                 for r in rows[accept]:
-                    lid = int(ids[r])
-                    stereo.append((lid, self.stereo(k, lid, z[r])))
+                    stereo.append((variables[r], self.stereo(k, variables[r], z[r])))
             new = np.array(new_rows, dtype=np.int64)
             if new.size:
                 ready = self._initialisation.ready(ids[new], z[new])
@@ -157,14 +162,26 @@ class GraphFrontEnd:
             if new.size:
                 m, cov = self._initial_landmarks(world_T_imu, z[new])
                 for r, point, P in zip(new, m, cov):
-                    lid = int(ids[r])
-                    self._lm_cov[lid] = P
-                    values.insert(L(lid), np.asarray(point, dtype=float))
-                    stereo.append((lid, self.stereo(k, lid, z[r])))
-                    new_ids.append(lid)
+                    var = self._new_variable(int(ids[r])) if variables[r] in self._marginalized else variables[r]
+                    self._lm_cov[var] = P
+                    values.insert(L(var), np.asarray(point, dtype=float))
+                    stereo.append((var, self.stereo(k, var, z[r])))
+                    new_ids.append(var)
         self._per_frame["stereo_factors"].append(len(stereo))
         self._per_frame["new_landmarks"].append(len(new_ids))
         self._commit(k, motion, stereo, values, new_ids)
+
+    def _new_variable(self, landmark_id: int) -> int:
+        """A new variable for a landmark seen again after the fixed lag marginalised its last one."""
+        var = self._next_variable
+        self._next_variable += 1
+        self._variable[landmark_id], self._landmark_of[var] = var, landmark_id
+        self.stats["landmarks_reinitialised"] += 1
+        return var
+
+    def variables_of(self, landmark_ids) -> list[int]:
+        """The current variable of each landmark id."""
+        return [self._variable.get(int(i), int(i)) for i in landmark_ids]
 
     def _reprojection_d2(self, world_T_imu, m, z, lids, tau) -> np.ndarray:
         """``r^T S^-1 r`` for ``r = z - z_hat`` at the predicted pose (see ``reprojection_probability``)."""
@@ -181,12 +198,16 @@ class GraphFrontEnd:
     # -- outputs ---------------------------------------------------------------------------
     def _estimate(self, smoothed_world_T_imu: np.ndarray, online_world_T_imu: np.ndarray,
                   lm: dict[int, np.ndarray], covs: dict[int, np.ndarray]) -> Estimate:
-        ids = np.array(sorted(lm), dtype=np.int64)
-        points = np.array([lm[i] for i in ids]).reshape(-1, 3)
+        """``lm`` and ``covs`` are by variable; the estimate of a landmark id is its latest variable's."""
+        latest = {}
+        for var in sorted(lm):  # variables of one landmark are numbered in the order they were made
+            latest[self._landmark_of.get(var, var)] = var
+        ids = np.array(sorted(latest), dtype=np.int64)
+        points = np.array([lm[latest[i]] for i in ids]).reshape(-1, 3)
         cov = np.full((ids.size, 3, 3), np.nan)
         for j, i in enumerate(ids):
-            if int(i) in covs:
-                cov[j] = covs[int(i)]
+            if latest[int(i)] in covs:
+                cov[j] = covs[latest[int(i)]]
         stats = dict(self.stats)
         stats["landmarks"] = int(ids.size)
         per_frame = {name: np.asarray(v) for name, v in self._per_frame.items()}

@@ -34,10 +34,9 @@ class ISAM2Smoother(GraphFrontEnd):
     """
 
     def __init__(self, camera: StereoCamera, world_T_imu0: np.ndarray, noise: NoiseModel = NoiseModel(),
-                 config: ISAM2Config = ISAM2Config(), last_sightings: np.ndarray | None = None):
-        """``last_sightings``: see `FixedLag`."""
+                 config: ISAM2Config = ISAM2Config()):
         super().__init__(camera, world_T_imu0, noise, config)
-        self._lag = FixedLag(config.fixed_lag, config.marginalize_every, last_sightings)
+        self._lag = FixedLag(config.fixed_lag, config.marginalize_every)
         self._params = config.isam2_params()
         self.isam = gtsam.ISAM2(self._params)
         self._ledger = FactorLedger()  # the factors of the ISAM2 object
@@ -285,8 +284,7 @@ class ISAM2Smoother(GraphFrontEnd):
         for lid in self._landmarks:
             lm[lid] = est.atPoint3(L(lid))
         covs = {}
-        for lid in (marginal_ids if marginal_ids is not None else []):
-            lid = int(lid)
+        for lid in self.variables_of(marginal_ids if marginal_ids is not None else []):
             if lid in self._landmarks:
                 try:
                     covs[lid] = self.isam.marginalCovariance(L(lid))

@@ -29,6 +29,9 @@ def test_metrics_json_has_the_contract_keys(bench_dir):
     for m in d["backends"].values():
         assert KEYS_BACKEND <= set(m) and {"median", "p95", "max"} == set(m["frame_ms"])
         assert m["ate_m"] is not None and m["peak_rss_mb"] > 0
+        g = m["scaling"]  # first against last tenth of the 80 frames
+        assert g["frame_ms_first_tenth"] > 0 and np.isclose(g["time_growth"], g["frame_ms_last_tenth"] / g["frame_ms_first_tenth"])
+        assert 0 < g["rss_mb_first_tenth"] <= g["rss_mb_last_tenth"] + 50
     assert KEYS_COMPARISON <= set(d["comparison"])
     assert 0.0 <= d["comparison"]["landmark_within_3sigma"] <= 1.0
 

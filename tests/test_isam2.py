@@ -287,7 +287,37 @@ def test_fixed_lag_bounds_the_graph(small_drive):
     ate_dr = _ate(dead.world_T_imu, d.gt_world_T_imu)
     assert _ate(est.smoothed_world_T_imu, d.gt_world_T_imu) < ate_dr
     assert est.smoothed_world_T_imu.shape == full.smoothed_world_T_imu.shape
-    assert est.landmark_ids.size == full.landmark_ids.size
+    assert est.landmark_ids.tolist() == full.landmark_ids.tolist()  # one estimate per landmark id
+
+
+UNUSED = ("gated_disparity_depth", "duplicate_observations", "behind_camera", "gated_reprojection",
+          "sightings_before_initialisation", "ignored_dropped_landmark")
+
+
+@pytest.mark.parametrize("lag", [None, 20])
+def test_every_observation_is_used_or_counted(small_drive, lag):
+    """Accounting: each observation is a stereo factor or counted by the gate that refused it. The small
+    drive sees 51 landmarks again after gaps of 4-91 frames; with a lag of 20 those beyond the window
+    come back as new variables (``landmarks_reinitialised``), none is ignored."""
+    d = small_drive
+    est = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config(fixed_lag=lag)), d).result()
+    s = est.stats
+    assert s["observations"] == d.observations.count == s["factors_added"] + sum(s[name] for name in UNUSED)
+    assert s["ignored_dropped_landmark"] == 0
+    assert (s["landmarks_reinitialised"] > 0) == (lag is not None)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_fixed_lag_online_estimate_is_within_ten_percent_of_full_smoothing(seed):
+    """The online pose of a fixed-lag smoother is the full smoother's but for the linearisation of the
+    marginalised part (exact for a linear model) and the new variables of landmarks seen again beyond
+    the lag: its ATE must stay within the 10% a user accepts for bounded memory. The lag is half the
+    drive (60 of 120 frames), so half the poses are marginalised (seeds 0-2; at a lag of 30 frames
+    seed 0 loses 12%, with 25 landmarks back as new variables)."""
+    d = synthetic.generate(synthetic.preset("small", seed=seed))
+    online = {lag: _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config(fixed_lag=lag)), d)
+              .result().world_T_imu for lag in (None, 60)}
+    assert _ate(online[60], d.gt_world_T_imu) <= 1.1 * _ate(online[None], d.gt_world_T_imu)
 
 
 def test_duplicates_and_delayed_initialisation_match_the_ekf():

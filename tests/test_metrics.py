@@ -88,3 +88,15 @@ def test_4dof_ate_is_the_best_yaw_and_translation():
     fine = np.linspace(best - 1e-3, best + 1e-3, 2001)
     assert abs(metrics.ate(est, ref, "4dof") - min(rmse_at(y) for y in fine)) < 1e-7
     assert metrics.ate(est, ref, "se3") < metrics.ate(est, ref, "4dof")  # the tilt is left for 4-DoF
+
+
+def test_scaling_compares_the_first_and_last_tenth():
+    from vislam.bench.runner import scaling
+
+    seconds = np.r_[np.full(10, 0.01), np.full(80, 0.02), np.full(10, 0.03)]
+    rss = np.linspace(100.0, 199.0, 100)
+    g = scaling(seconds, rss)
+    assert np.isclose(g["frame_ms_first_tenth"], 10.0) and np.isclose(g["frame_ms_last_tenth"], 30.0)
+    assert np.isclose(g["time_growth"], 3.0)
+    assert np.isclose(g["rss_growth_mb"], np.mean(rss[-10:]) - np.mean(rss[:10]))
+    assert "rss_mb_first_tenth" not in scaling(seconds, None)

@@ -25,6 +25,7 @@ from vislam.core.estimation import NoiseModel, frames
 from vislam.filters.prediction import DeadReckoning
 from vislam.smoothers.config import ISAM2Config
 from vislam.smoothers.isam2 import ISAM2Smoother
+from vislam.bench import runner
 
 spec = json.loads({spec!r})
 if spec["data"].startswith("synthetic:"):
@@ -57,6 +58,7 @@ out = dict(data=spec["data"], config=spec.get("config", {{}}), frames=d.num_fram
            peak_rss_mb=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
            rss_growth_kb_per_frame=round(float(np.polyfit(k_[half], r_[half], 1)[0]) * 1024, 1) if half.sum() > 2 else None,
            live_factors_end=int(est.per_frame["live_factors"][-1]),
+           scaling=runner.scaling(ms / 1e3, None),  # first vs last tenth of the frames
            stats={{k: v for k, v in est.stats.items() if isinstance(v, int) and v}})
 if d.gt_world_T_imu is not None:
     dr = DeadReckoning(d.initial_world_T_imu, noise)
@@ -92,7 +94,7 @@ def main() -> None:
             specs.append({"data": f"synthetic:default:{seed}:{outliers}", "noise": {"process_noise": inflated}})
     if "--large" in sys.argv:  # the size of 10.npz: several minutes
         specs.append({"data": "synthetic:large:0:0.0"})
-        specs.append({"data": "synthetic:large:0:0.0", "config": {"fixed_lag": 100}})
+        specs.append({"data": "synthetic:large:0:0.0", "config": {"fixed_lag": 100}})  # ~85 s, flat per-frame time
     for spec in specs:
         res = run(spec)
         res["noise"] = spec.get("noise", {})
