@@ -45,8 +45,8 @@ class RunResult:
     runtime_s: float
     peak_rss_mb: float
     frame_failures: int = 0
-    label: str = ""
-    frame_rss_mb: np.ndarray | None = None  # resident set size after each frame  # names the run's files; the backend unless a bench runs one backend twice
+    label: str = ""  # names the run's files; the backend unless a bench runs one backend twice
+    frame_rss_mb: np.ndarray | None = None  # resident set size after each frame
 
 
 @dataclass(frozen=True)

@@ -78,7 +78,6 @@ class GraphFrontEnd:
         self._lm_cov: dict[int, np.ndarray] = {}  # triangulation covariance at first sighting (for the gate)
         self._dropped: set[int] = set()
         self._marginalized: set[int] = set()
-        self._timestamps: list[float] = []
         self._per_frame: dict[str, list] = {"stereo_factors": [], "new_landmarks": []}
 
     # -- to provide ------------------------------------------------------------------------
@@ -105,7 +104,6 @@ class GraphFrontEnd:
             raise ValueError(f"frames must arrive in order: expected frame {self._k + 1}, got {k}")
         self._k = k
         self.stats["frames"] += 1
-        self._timestamps.append(frame.t)
         values = gtsam.Values()
         if k == 0:
             world_T_imu = self.world_T_imu0
@@ -127,7 +125,7 @@ class GraphFrontEnd:
             repeat = repeated_rows(ids, ok)
             self.stats["duplicate_observations"] += int(np.count_nonzero(repeat))
             existing_rows, new_rows = [], []
-            variables = [self._variable.get(int(i), int(i)) for i in ids]
+            variables = self.variables_of(ids)
             for row in np.flatnonzero(ok & ~repeat):
                 var = variables[row]
                 if var in self._landmarks:

@@ -35,9 +35,6 @@ else:
     d = load(spec["data"])
 noise = NoiseModel(**{{k: tuple(v) if isinstance(v, list) else v for k, v in spec.get("noise", {{}}).items()}})
 sm = ISAM2Smoother(d.camera, d.initial_world_T_imu, noise, ISAM2Config(**spec.get("config", {{}})))
-def rss_mb():
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * 4096 / 2**20
 ms, rss = [], []
 t0 = time.perf_counter()
 for fr in frames(d):
@@ -45,7 +42,7 @@ for fr in frames(d):
     sm.process(fr)
     ms.append(1e3 * (time.perf_counter() - t))
     if fr.k % 10 == 0:
-        rss.append((fr.k, rss_mb()))
+        rss.append((fr.k, runner.rss_mb()))
 t1 = time.perf_counter()
 est = sm.result()
 wall = time.perf_counter() - t0
