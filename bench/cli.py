@@ -117,13 +117,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("data", nargs="?", default="synthetic", metavar="DATA",
                    help="a dataset file or built-in name (default synthetic); with --runs, synthetic or synthetic-small")
     p.add_argument("--runs", type=positive_int, default=None, metavar="N", help="Monte Carlo over N seeds (every linearisation)")
-    p.add_argument("--jobs", type=positive_int, default=1, metavar="J")
+    _workers(p, "the Monte Carlo's seeds")
     p.add_argument("--landmark-range", type=float, default=None, metavar="M",
                    help="landmarks are seen up to M m (default 60, the built-in drive's)")
     p.add_argument("--out", type=Path, default=Path("results/consistency"), metavar="DIR")
     _config(p)
     _selection(p)
+
+    p = sub.add_parser("sweep", help="every combination of datasets, backends, seeds and config values in SPEC.toml, "
+                                     "as Dask tasks; statistics over runs (summary.csv, report)")
+    p.add_argument("spec", type=Path, metavar="SPEC.toml")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR",
+                   help="results.jsonl (one line per finished task; a rerun resumes), summary.csv, report.md/html")
+    _workers(p, "tasks")
     return parser
+
+
+def _workers(parser: argparse.ArgumentParser, what: str) -> None:
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("--jobs", type=positive_int, default=1, metavar="N",
+                       help=f"run the {what} on a local Dask cluster of N worker processes (1: here, in order)")
+    group.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                       help=f"run the {what} on the Dask cluster of this scheduler (dask scheduler / dask worker)")
 
 
 def run_config(args):
@@ -267,7 +282,8 @@ def cmd_consistency(args) -> int:
     single = {"--linearisation": args.linearisation is not None, "--truth": args.truth is not None,
               "--feature-stride": args.feature_stride != 1, "--max-frames": args.max_frames is not None,
               "--frame-range": args.frame_range is not None}
-    monte_carlo = {"--jobs": args.jobs != 1, "--landmark-range": args.landmark_range is not None}
+    monte_carlo = {"--jobs": args.jobs != 1, "--scheduler": args.scheduler is not None,
+                   "--landmark-range": args.landmark_range is not None}
     unused = [flag for flag, given in (monte_carlo if args.runs is None else single).items() if given]
     if unused:
         raise UsageError(f"{', '.join(unused)}: " + ("only with --runs (the Monte Carlo)" if args.runs is None
@@ -282,7 +298,8 @@ def cmd_consistency(args) -> int:
         raise UsageError(f"--landmark-range must be above 1 m, got {args.landmark_range}")
     cfg = run_config(args)
     frames = 120 if args.data == "synthetic-small" else None
-    mc = consistency.monte_carlo(cfg, args.runs, args.jobs, frames, consistency.VARIANTS, args.landmark_range)
+    mc = consistency.monte_carlo(cfg, args.runs, args.jobs, frames, consistency.VARIANTS, args.landmark_range,
+                                 args.scheduler)
     with StagedDir(args.out) as stage:
         consistency.write_report(stage, mc, cfg)
     lo, hi = mc["bounds"]
@@ -293,8 +310,18 @@ def cmd_consistency(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    from vislam.bench import sweep
+
+    spec = sweep.load_spec(args.spec)
+    counts = sweep.sweep(spec, args.out, args.jobs, args.scheduler)
+    print(f"{counts['tasks']} tasks: {counts['ran']} ran, {counts['skipped']} finished before, {counts['failed']} failed")
+    print(f"report: {args.out / 'report.html'}")
+    return 1 if counts["failed"] else 0
+
+
 COMMANDS = {"datasets": cmd_datasets, "synth": cmd_synth, "dump-config": cmd_dump_config, "run": cmd_run, "bench": cmd_bench,
-            "calibrate": cmd_calibrate, "consistency": cmd_consistency}
+            "calibrate": cmd_calibrate, "consistency": cmd_consistency, "sweep": cmd_sweep}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -145,3 +145,13 @@ def to_toml(config: RunConfig) -> str:
 
 def as_dict(config: RunConfig) -> dict:
     return dataclasses.asdict(config)
+
+
+def from_dict(values: dict) -> RunConfig:
+    """The inverse of `as_dict` after a JSON round trip (lists back to tuples): a config that crossed a
+    process boundary as plain data. Every section and field must be present."""
+    sections = {}
+    for f in dataclasses.fields(RunConfig):
+        section = f.default_factory()
+        sections[f.name] = type(section)(**{k: tuple(v) if isinstance(v, list) else v for k, v in values[f.name].items()})
+    return RunConfig(**sections)

@@ -164,39 +164,38 @@ def matched_drive(noise, seed: int, frames: int | None = None, landmark_range: f
     return synthetic.generate(synthetic.preset("default", seed=seed, **overrides), name=f"mc-{seed}")
 
 
-def nees_run(args) -> dict[str, np.ndarray]:
-    """One Monte Carlo run: pose NEES over time for each EKF linearisation (a process-pool task)."""
+def nees_run(args) -> np.ndarray:
+    """One Monte Carlo task: the pose NEES over time of one EKF linearisation on one seed's drive."""
     from vislam.bench import runner
 
-    seed, cfg, frames, variants, landmark_range = args
+    seed, variant, cfg, frames, landmark_range = args
     dataset = matched_drive(cfg.noise, seed, frames, landmark_range)
-    out = {}
-    for name in variants:
-        run_cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, mode="slam", linearisation=name))
-        est = runner.run(dataset, "ekf", run_cfg, progress=False).estimate
-        out[name] = metrics.pose_d2(est.world_T_imu, est.pose_cov, dataset.gt_world_T_imu)
-    out["t"] = dataset.timestamps - dataset.timestamps[0]
-    return out
+    run_cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, mode="slam", linearisation=variant))
+    est = runner.run(dataset, "ekf", run_cfg, progress=False).estimate
+    return metrics.pose_d2(est.world_T_imu, est.pose_cov, dataset.gt_world_T_imu)
 
 
 def monte_carlo(cfg, runs: int, jobs: int = 1, frames: int | None = None, variants=VARIANTS,
-                landmark_range: float | None = None) -> dict:
-    """ANEES over time of each EKF linearisation over ``runs`` seeds, with the 95% chi-square bounds."""
-    import concurrent.futures as futures
-    import multiprocessing
+                landmark_range: float | None = None, scheduler: str | None = None) -> dict:
+    """ANEES over time of each EKF linearisation over ``runs`` seeds, with the 95% chi-square bounds.
+    Each (seed, linearisation) is a task, run here, on ``jobs`` local Dask workers or on the cluster at
+    ``scheduler`` (`vislam.bench.parallel`)."""
+    from vislam.bench import parallel
 
-    tasks = [(seed, cfg, frames, tuple(variants), landmark_range) for seed in range(runs)]
-    if jobs > 1:
-        with futures.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-            results = list(pool.map(nees_run, tasks))
-    else:
-        results = [nees_run(t) for t in tasks]
+    tasks = [(seed, variant, cfg, frames, landmark_range) for seed in range(runs) for variant in variants]
+    d2 = {}
+    with parallel.Pool(jobs, scheduler) as pool:
+        for i, result in pool.as_completed(nees_run, tasks):
+            if isinstance(result, BaseException):
+                raise result
+            d2[tasks[i][:2]] = result
+    t = matched_drive(cfg.noise, 0, frames, landmark_range).timestamps
     lo, hi = chi2.mean_bounds(6, runs)
-    out = {"runs": runs, "bounds": (lo, hi), "t": results[0]["t"], "anees": {}, "summary": {},
+    out = {"runs": runs, "bounds": (lo, hi), "t": t - t[0], "anees": {}, "summary": {},
            "landmark_range_m": float(_default_range() if landmark_range is None else landmark_range),
            "init_max_depth_m": cfg.noise.init_max_depth}
     for name in variants:
-        anees = np.mean([r[name] for r in results], axis=0)
+        anees = np.mean([d2[seed, name] for seed in range(runs)], axis=0)
         out["anees"][name] = anees
         out["summary"][name] = {"anees_mean": float(anees.mean()), "anees_final": float(anees[-1]),
                                 "fraction_in_bounds": float(np.mean((anees >= lo) & (anees <= hi)))}

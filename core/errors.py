@@ -19,3 +19,7 @@ class ConfigError(VislamError, ValueError):
 
 class UsageError(VislamError):
     """Flags of a command that do not fit together."""
+
+
+class ClusterError(VislamError):
+    """Parallel work that cannot start: Dask not installed, a scheduler that cannot be reached."""

@@ -29,7 +29,10 @@ BUILTINS: dict[str, tuple[str, Callable[[], Dataset]]] = {
                    kitti_vo.load),
 }
 
-__all__ = ["Dataset", "DatasetError", "Observations", "LAYOUTS", "BUILTINS", "load"]
+# Built-ins drawn by the generator (name -> `synthetic.PRESETS` key): a seed redraws them.
+GENERATED = {"synthetic": "default", "synthetic-small": "small"}
+
+__all__ = ["Dataset", "DatasetError", "Observations", "LAYOUTS", "BUILTINS", "GENERATED", "load"]
 
 
 def detect_layout(keys: frozenset[str], name: str):
@@ -45,15 +48,21 @@ def detect_layout(keys: frozenset[str], name: str):
 
 
 def load(spec: str | Path, feature_stride: int = 1, max_frames: int | None = None,
-         frame_range: tuple[int, int] | None = None, truth: str | Path | None = None, find_truth: bool = True) -> Dataset:
+         frame_range: tuple[int, int] | None = None, truth: str | Path | None = None, find_truth: bool = True,
+         seed: int | None = None) -> Dataset:
     """Load a built-in dataset by name or a file of any supported layout, then select frames/features.
+    ``seed`` redraws a generated built-in (`GENERATED`); it means nothing for a file.
 
     Ground truth: the pose file ``truth`` (KITTI or TUM, :mod:`vislam.core.datasets.truth`) if given, else
     ``<stem>_gt_poses.txt`` beside a data file if it exists (and ``find_truth``), else whatever the
     file itself carries.
     """
     spec_str = str(spec)
-    if spec_str in BUILTINS:
+    if seed is not None:
+        if spec_str not in GENERATED:
+            raise DatasetError(f"{spec_str}: a seed redraws only a generated dataset ({', '.join(GENERATED)})")
+        dataset = synthetic.generate(synthetic.preset(GENERATED[spec_str], seed=seed), name=f"{spec_str}-seed{seed}")
+    elif spec_str in BUILTINS:
         dataset = BUILTINS[spec_str][1]()
     else:
         path = Path(spec)

@@ -1,0 +1,257 @@
+"""Sweeps: the SPEC checked before anything runs, the task grid, a real Dask `LocalCluster` giving the
+same metrics as a run in this process, a worker killed mid-sweep, resume after a killed sweep, and
+the statistics over runs."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from vislam.bench import parallel, sweep
+from vislam.bench.cli import main
+from vislam.core.errors import ClusterError, ConfigError
+
+distributed = pytest.importorskip("distributed")
+
+# Metrics that depend on the clock or the process, not on the data and config.
+TIMED = {"runtime_s", "frame_ms_median", "time_growth", "rss_mb_max"}
+
+SMALL = """
+datasets = ["synthetic-small"]
+backends = ["deadreckon", "ekf", "isam2"]
+seeds = [0, 1]
+max_frames = 25
+[grid]
+"ekf.linearisation" = ["standard", "invariant"]
+"""
+
+
+def write_spec(folder: Path, text: str = SMALL) -> Path:
+    path = folder / "spec.toml"
+    path.write_text(text)
+    return path
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """Two single-threaded worker processes on loopback, shared by this module's cluster tests."""
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                                  host="127.0.0.1") as c:
+        yield c
+
+
+def metrics_by_key(out: Path) -> dict[str, dict]:
+    return {line["key"]: line for line in sweep.read_results(out / sweep.RESULTS)}
+
+
+@pytest.mark.parametrize("text, message", [
+    ('datasets = ["synthetic"]\nbackends = ["ekf"]\nseed = [1]\n', "unknown key(s) seed"),
+    ('datasets = []\nbackends = ["ekf"]\n', "'datasets' must be a non-empty list"),
+    ('datasets = ["nowhere.npz"]\nbackends = ["ekf"]\n', "no such file or built-in dataset: nowhere.npz"),
+    ('datasets = ["synthetic"]\nbackends = ["ekf", "kalman"]\n', "unknown backend(s) kalman"),
+    ('datasets = ["synthetic"]\nbackends = ["ekf"]\n[grid]\n"ekf.lineariastion" = ["fej"]\n',
+     "unknown config key 'ekf.lineariastion'"),
+    ('datasets = ["synthetic"]\nbackends = ["ekf"]\n[grid]\n"noise.pixel_sigma" = []\n', "'noise.pixel_sigma' must be a non-empty list"),
+    ('datasets = ["synthetic"]\nbackends = ["ekf"]\n[grid]\n"noise.pixel_sigma" = ["one"]\n', "must be a number"),
+    ('datasets = ["synthetic"]\nbackends = ["ekf"]\nseeds = [0, 0]\n', "'seeds' lists a value twice"),
+    ('datasets = ["synthetic"]\nbackends = ["ekf"]\n[grid]\npixel_sigma = [1.0]\n', "must be section.key"),
+    ('datasets = "synthetic"\n', "'datasets' must be a non-empty list"),
+    ('datasets = [\n', "not valid TOML"),
+])
+def test_a_bad_spec_is_one_line_exit_2_and_nothing_runs(tmp_path, capsys, text, message):
+    out = tmp_path / "out"
+    code = main(["sweep", str(write_spec(tmp_path, text)), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_tasks_are_the_product_each_backend_over_the_keys_it_reads(tmp_path):
+    spec = sweep.load_spec(write_spec(tmp_path, SMALL.replace('"synthetic-small"]', '"synthetic-small", "kitti00-vo"]')
+                                      + '"noise.pixel_sigma" = [1.0, 2.0]\n'))
+    tasks = sweep.tasks(spec)
+    count = {}
+    for t in tasks:
+        count[(t["dataset"], t["backend"])] = count.get((t["dataset"], t["backend"]), 0) + 1
+    # deadreckon and isam2 read [noise], not [ekf]: 2 pixel sigmas; the EKF both keys: 4; x seeds (files: one run)
+    assert count == {("synthetic-small", "deadreckon"): 4, ("synthetic-small", "ekf"): 8, ("synthetic-small", "isam2"): 4,
+                     ("kitti00-vo", "deadreckon"): 2, ("kitti00-vo", "ekf"): 4, ("kitti00-vo", "isam2"): 2}
+    assert len({t["key"] for t in tasks}) == len(tasks)
+    assert all(t["seed"] is None for t in tasks if t["dataset"] == "kitti00-vo")
+    assert {t["config"]["noise"]["pixel_sigma"] for t in tasks} == {1.0, 2.0}
+    json.dumps(tasks)  # plain data only: nothing but JSON crosses to a worker
+    again = sweep.tasks(sweep.load_spec(tmp_path / "spec.toml"))
+    assert [t["key"] for t in again] == [t["key"] for t in tasks]
+
+
+def test_relative_paths_are_the_specs_and_a_base_config_changes_the_keys(tmp_path):
+    folder = tmp_path / "specs"
+    folder.mkdir()
+    assert main(["synth", str(folder / "drive.npz"), "--size", "small", "--frames", "20"]) == 0
+    (folder / "base.toml").write_text("[noise]\npixel_sigma = 1.5\n")
+    plain = sweep.load_spec(write_spec(folder, 'datasets = ["drive.npz"]\nbackends = ["ekf"]\n'))
+    based = sweep.load_spec(write_spec(folder, 'datasets = ["drive.npz"]\nbackends = ["ekf"]\nconfig = "base.toml"\n'))
+    assert plain.paths == (str((folder / "drive.npz").resolve()),)
+    (a,), (b,) = sweep.tasks(plain), sweep.tasks(based)
+    assert b["config"]["noise"]["pixel_sigma"] == 1.5 and a["key"] != b["key"]
+
+
+@pytest.mark.slow
+def test_a_local_cluster_gives_the_metrics_of_a_run_here(tmp_path, cluster):
+    spec = sweep.load_spec(write_spec(tmp_path))
+    here = sweep.sweep(spec, tmp_path / "here", jobs=1, progress=False)
+    there = sweep.sweep(spec, tmp_path / "there", scheduler=cluster.scheduler_address, progress=False)
+    assert here == there == {"tasks": 8, "skipped": 0, "ran": 8, "failed": 0}
+    a, b = metrics_by_key(tmp_path / "here"), metrics_by_key(tmp_path / "there")
+    assert a.keys() == b.keys()
+    workers = {line["worker"] for line in b.values()}
+    assert len(workers) == 2 and f"{os.uname().nodename}:{os.getpid()}" not in workers
+    for key, line in a.items():
+        deterministic = {k: v for k, v in line["metrics"].items() if k not in TIMED}
+        assert deterministic.keys() == {k for k in b[key]["metrics"] if k not in TIMED}
+        for k, v in deterministic.items():
+            assert b[key]["metrics"][k] == pytest.approx(v, rel=1e-9, abs=1e-12), (line["backend"], k)
+
+
+def test_the_same_sweep_again_runs_nothing_and_rewrites_the_report(tmp_path):
+    spec = sweep.load_spec(write_spec(tmp_path, SMALL.replace('["deadreckon", "ekf", "isam2"]', '["deadreckon"]')))
+    assert sweep.sweep(spec, tmp_path / "out", progress=False)["ran"] == 2
+    (tmp_path / "out" / "report.md").unlink()
+    assert sweep.sweep(spec, tmp_path / "out", progress=False) == {"tasks": 2, "skipped": 2, "ran": 0, "failed": 0}
+    assert (tmp_path / "out" / "report.md").exists()
+
+
+@pytest.mark.slow
+def test_a_killed_sweep_resumes_without_redoing_finished_tasks(tmp_path):
+    """`vislam sweep` killed (SIGKILL) after its first lines; the same command again runs only the rest."""
+    spec = write_spec(tmp_path, SMALL.replace("max_frames = 25", "max_frames = 60"))
+    out = tmp_path / "out"
+    results = out / sweep.RESULTS
+    cmd = [sys.executable, "-m", "vislam.bench.cli", "sweep", str(spec), "--out", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and (not results.exists() or len(results.read_text().splitlines()) < 2):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    before = results.read_text().splitlines()
+    assert 2 <= len(before) < 8, "the sweep must be killed mid-way"
+    code = subprocess.run(cmd, capture_output=True, text=True)
+    assert code.returncode == 0, code.stderr
+    assert f"{8 - len(before)} ran, {len(before)} finished before" in code.stdout
+    after = results.read_text().splitlines()
+    assert after[:len(before)] == before and len(after) == 8
+    assert len({json.loads(line)["key"] for line in after}) == 8
+
+
+def test_a_torn_last_line_is_dropped_so_that_appends_start_a_line(tmp_path):
+    path = tmp_path / sweep.RESULTS
+    path.write_text('{"key": "a", "status": "ok"}\n{"key": "b", "sta')
+    assert [line["key"] for line in sweep.read_results(path)] == ["a"]
+    assert path.read_text() == '{"key": "a", "status": "ok"}\n'
+
+
+@pytest.mark.slow
+def test_a_worker_killed_mid_sweep_still_leaves_complete_results(tmp_path):
+    """SIGKILL of a worker while it runs a task: Dask reruns the task elsewhere; every task has its line."""
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                                  host="127.0.0.1") as c, distributed.Client(c) as client:
+        spec = sweep.load_spec(write_spec(tmp_path, SMALL.replace("max_frames = 25", "max_frames = 80")))
+        counts = {}
+        thread = threading.Thread(target=lambda: counts.update(
+            sweep.sweep(spec, tmp_path / "out", scheduler=c.scheduler_address, progress=False)))
+        thread.start()
+        killed = None
+        deadline = time.time() + 120
+        while killed is None and time.time() < deadline:
+            busy = [w for w, keys in client.processing().items() if keys]
+            if busy and (tmp_path / "out" / sweep.RESULTS).exists():
+                pid = client.run(os.getpid, workers=busy[:1])[busy[0]]
+                os.kill(pid, signal.SIGKILL)
+                killed = pid
+            time.sleep(0.05)
+        thread.join(300)
+    assert killed is not None and not thread.is_alive()
+    lines = metrics_by_key(tmp_path / "out")
+    assert counts == {"tasks": 8, "skipped": 0, "ran": 8, "failed": 0}
+    assert len(lines) == 8 and all(line["status"] == "ok" for line in lines.values())
+    assert all(f":{killed}" not in line["worker"] for line in lines.values())
+
+
+def test_summary_groups_by_every_varied_parameter(tmp_path):
+    spec = sweep.load_spec(write_spec(tmp_path, SMALL.replace('["deadreckon", "ekf", "isam2"]', '["deadreckon", "ekf"]')))
+    sweep.sweep(spec, tmp_path / "out", progress=False)
+    lines = list(metrics_by_key(tmp_path / "out").values())
+    with open(tmp_path / "out" / "summary.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["backend"], r["ekf.linearisation"]) for r in rows] == [
+        ("deadreckon", "—"), ("ekf", "standard"), ("ekf", "invariant")]
+    for row in rows:
+        ate = [line["metrics"]["ate_m"] for line in lines if line["backend"] == row["backend"]
+               and line["params"].get("ekf.linearisation", "—") == row["ekf.linearisation"]]
+        assert int(row["runs"]) == len(ate) == 2 and row["failed"] == "0"
+        for stat, value in (("mean", np.mean(ate)), ("median", np.median(ate)), ("min", min(ate)), ("max", max(ate))):
+            assert float(row[f"ate_m_{stat}"]) == pytest.approx(value, rel=1e-12)
+    html = (tmp_path / "out" / "report.html").read_text()
+    assert html.count("data:image/png;base64,") == sum(1 for p in (tmp_path / "out").glob("box_*.png"))
+    assert "src='box_" not in html and "ATE 4-DoF" in html
+
+
+def test_a_failed_task_is_recorded_and_the_sweep_goes_on(tmp_path):
+    """A file that vanishes after the SPEC was checked: its task fails with the dataset's one line, the
+    others finish, and the exit code says so."""
+    assert main(["synth", str(tmp_path / "gone.npz"), "--size", "small", "--frames", "10"]) == 0
+    spec = write_spec(tmp_path, 'datasets = ["gone.npz", "synthetic-small"]\nbackends = ["deadreckon"]\nmax_frames = 10\n')
+    checked = sweep.load_spec(spec)
+    (tmp_path / "gone.npz").unlink()
+    counts = sweep.sweep(checked, tmp_path / "out", progress=False)
+    assert counts == {"tasks": 2, "skipped": 0, "ran": 2, "failed": 1}
+    failed = [line for line in metrics_by_key(tmp_path / "out").values() if line["status"] == "failed"]
+    assert len(failed) == 1 and "DatasetError: no such file" in failed[0]["error"]
+    assert "Failed tasks" in (tmp_path / "out" / "report.md").read_text()
+
+
+@pytest.mark.slow
+def test_the_monte_carlo_on_a_cluster_equals_the_one_here(cluster):
+    from vislam.bench import config, consistency
+
+    cfg = config.resolve()
+    here = consistency.monte_carlo(cfg, 2, frames=15)
+    there = consistency.monte_carlo(cfg, 2, frames=15, scheduler=cluster.scheduler_address)
+    for name in consistency.VARIANTS:
+        np.testing.assert_allclose(there["anees"][name], here["anees"][name], rtol=1e-9)
+
+
+def test_without_dask_parallel_runs_say_what_to_install(monkeypatch):
+    monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed -> ImportError
+    with pytest.raises(ClusterError, match=r"pip install 'vislam\[dask\]'"), parallel.Pool(jobs=2):
+        pass
+    with parallel.Pool() as pool:  # one job here needs no Dask
+        assert [r for _, r in pool.as_completed(abs, [-1, 2])] == [1, 2]
+
+
+def test_an_unreachable_scheduler_is_one_line_exit_2_before_anything_is_written(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(parallel, "CONNECT_TIMEOUT_S", 1)
+    out = tmp_path / "out"
+    code = main(["sweep", str(write_spec(tmp_path)), "--out", str(out), "--scheduler", "tcp://127.0.0.1:9"])
+    err = capsys.readouterr().err
+    assert code == 2 and "cannot reach the Dask scheduler at tcp://127.0.0.1:9" in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_jobs_and_scheduler_exclude_each_other(tmp_path, capsys):
+    assert main(["sweep", str(write_spec(tmp_path)), "--out", str(tmp_path / "o"), "--jobs", "2",
+                 "--scheduler", "tcp://127.0.0.1:9"]) == 2
+    assert "not allowed with argument" in capsys.readouterr().err
+
+
+def test_a_missing_spec_is_a_config_error(tmp_path):
+    with pytest.raises(ConfigError):
+        sweep.load_spec(tmp_path / "missing.toml")
