@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -332,6 +333,9 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # --help (0) or a flag error argparse has reported (2)
         return int(exc.code or 0)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="vislam: %(message)s")
+    # Dask's own loggers say INFO about every worker start and stop; read from the environment when
+    # distributed is first imported (here and in the workers), unless the user set it.
+    os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "info" if args.verbose else "warning")
     try:
         return COMMANDS[args.command](args)
     except UsageError as exc:  # flags that do not fit together: argparse reports it with the command's usage

@@ -255,3 +255,17 @@ def test_jobs_and_scheduler_exclude_each_other(tmp_path, capsys):
 def test_a_missing_spec_is_a_config_error(tmp_path):
     with pytest.raises(ConfigError):
         sweep.load_spec(tmp_path / "missing.toml")
+
+
+def test_local_workers_keep_glibcs_malloc_defaults():
+    """Dask's nanny would give its workers MALLOC_TRIM_THRESHOLD_=65536 (the EKF 1.4x slower: page faults)."""
+    if "MALLOC_TRIM_THRESHOLD_" in os.environ:
+        pytest.skip("set in this shell: the workers inherit it on purpose")
+    with parallel.Pool(jobs=2) as pool:
+        seen = dict(pool.as_completed(os.environ.get, ["MALLOC_TRIM_THRESHOLD_", "OPENBLAS_NUM_THREADS"]))
+    assert seen == {0: None, 1: "1"}
+
+
+def test_scheduler_is_a_monte_carlo_flag_of_consistency(capsys):
+    assert main(["consistency", "synthetic", "--scheduler", "tcp://127.0.0.1:9"]) == 2
+    assert "--scheduler: only with --runs" in capsys.readouterr().err
