@@ -33,9 +33,14 @@ from vislam.core.errors import ConfigError, VislamError
 
 RESULTS = "results.jsonl"
 CHECK = "consistency"  # the EKF-vs-iSAM2 check, a backend of its own in a sweep
-# The config sections each backend reads: a grid key of another section does not multiply its tasks.
-SECTIONS = {"deadreckon": {"noise"}, "ekf": {"noise", "ekf"}, "isam2": {"noise", "isam2"},
-            "batch": {"noise", "isam2", "batch"}, CHECK: {"noise", "ekf", "isam2"}}
+# The config sections (or single keys) each backend reads: a grid key it does not read does not multiply its tasks.
+READS = {"deadreckon": {"noise.process_noise", "noise.prior_sigma", "noise.velocity_bias"}, "ekf": {"noise", "ekf"},
+         "isam2": {"noise", "isam2"}, "batch": {"noise", "isam2", "batch"}, CHECK: {"noise", "ekf", "isam2"}}
+
+
+def reads(backend: str, key: str) -> bool:
+    """Whether ``backend`` reads the config key ``section.name``."""
+    return key in READS[backend] or key.partition(".")[0] in READS[backend]
 SPEC_KEYS = ("datasets", "backends", "seeds", "grid", "config", "preset", "max_frames", "feature_stride")
 
 
@@ -141,12 +146,12 @@ def task_key(task: dict) -> str:
 
 def tasks(spec: Spec) -> list[dict]:
     """The sweep's tasks: datasets x backends x seeds (generated built-ins only) x grid points, each
-    backend over the grid keys of the sections it reads (`SECTIONS`) only."""
+    backend over the grid keys it reads (`READS`) only."""
     out = {}
     for name, path in zip(spec.datasets, spec.paths):
         seeds = spec.seeds if path in datasets.GENERATED else (None,)
         for backend, seed, point in itertools.product(spec.backends, seeds, combinations(spec.grid)):
-            point = {k: v for k, v in point.items() if k.partition(".")[0] in SECTIONS[backend]}
+            point = {k: v for k, v in point.items() if reads(backend, k)}
             cfg = json.loads(json.dumps(config_mod.as_dict(configure(spec.config, point))))
             task = {"dataset": name, "path": path, "backend": backend, "seed": seed, "params": point, "config": cfg,
                     "max_frames": spec.max_frames, "feature_stride": spec.feature_stride}

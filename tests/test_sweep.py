@@ -80,9 +80,10 @@ def test_tasks_are_the_product_each_backend_over_the_keys_it_reads(tmp_path):
     count = {}
     for t in tasks:
         count[(t["dataset"], t["backend"])] = count.get((t["dataset"], t["backend"]), 0) + 1
-    # deadreckon and isam2 read [noise], not [ekf]: 2 pixel sigmas; the EKF both keys: 4; x seeds (files: one run)
-    assert count == {("synthetic-small", "deadreckon"): 4, ("synthetic-small", "ekf"): 8, ("synthetic-small", "isam2"): 4,
-                     ("kitti00-vo", "deadreckon"): 2, ("kitti00-vo", "ekf"): 4, ("kitti00-vo", "isam2"): 2}
+    # isam2 reads noise.pixel_sigma, not [ekf]: 2 points; the EKF both keys: 4; dead reckoning neither: 1;
+    # x 2 seeds (a file: its one run)
+    assert count == {("synthetic-small", "deadreckon"): 2, ("synthetic-small", "ekf"): 8, ("synthetic-small", "isam2"): 4,
+                     ("kitti00-vo", "deadreckon"): 1, ("kitti00-vo", "ekf"): 4, ("kitti00-vo", "isam2"): 2}
     assert len({t["key"] for t in tasks}) == len(tasks)
     assert all(t["seed"] is None for t in tasks if t["dataset"] == "kitti00-vo")
     assert {t["config"]["noise"]["pixel_sigma"] for t in tasks} == {1.0, 2.0}
@@ -257,10 +258,11 @@ def test_a_missing_spec_is_a_config_error(tmp_path):
         sweep.load_spec(tmp_path / "missing.toml")
 
 
-def test_local_workers_keep_glibcs_malloc_defaults():
-    """Dask's nanny would give its workers MALLOC_TRIM_THRESHOLD_=65536 (the EKF 1.4x slower: page faults)."""
-    if "MALLOC_TRIM_THRESHOLD_" in os.environ:
-        pytest.skip("set in this shell: the workers inherit it on purpose")
+def test_local_workers_keep_glibcs_malloc_defaults(monkeypatch):
+    """Dask's nanny would give its workers MALLOC_TRIM_THRESHOLD_=65536 (the EKF 1.4x slower: page faults).
+    A nanny also sets it in its own process, so a cluster started earlier by this test session leaves it
+    here: removed first, as in a fresh shell."""
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
     with parallel.Pool(jobs=2) as pool:
         seen = dict(pool.as_completed(os.environ.get, ["MALLOC_TRIM_THRESHOLD_", "OPENBLAS_NUM_THREADS"]))
     assert seen == {0: None, 1: "1"}
