@@ -16,10 +16,11 @@ class FactorLedger:
         self._factors: list[gtsam.NonlinearFactor | None] = []  # None: removed
         self._landmark: list[int | None] = []
         self._by_landmark: dict[int, list[int]] = {}
+        self._removed = 0  # empty slots (kept: the bench asks the live count every frame)
 
     def __len__(self) -> int:
         """The number of live factors."""
-        return len(self._factors) - self._factors.count(None)
+        return len(self._factors) - self._removed
 
     @property
     def next_index(self) -> int:
@@ -62,6 +63,7 @@ class FactorLedger:
         """Remove factor ``i``; False if it was already removed."""
         live = self._factors[i] is not None
         self._factors[i] = None
+        self._removed += live
         return live
 
     def remove_landmark(self, landmark_id: int) -> int:
@@ -75,6 +77,6 @@ class FactorLedger:
     def compact(self) -> None:
         """Drop the removed factors and renumber the live ones in order."""
         live = [(f, lid) for f, lid in zip(self._factors, self._landmark) if f is not None]
-        self._factors, self._landmark, self._by_landmark = [], [], {}
+        self._factors, self._landmark, self._by_landmark, self._removed = [], [], {}, 0
         for f, lid in live:
             self.add(f, lid)
