@@ -255,6 +255,11 @@ def write_report(out, mc: dict, cfg) -> None:
         f"{html_rows}</table><img style='max-width:100%' src='data:image/png;base64,{img}'></body></html>")
 
 
+# The keys `matched` sets whatever the configuration says (so a sweep does not vary them for the check).
+MATCHED_KEYS = ("ekf.chi2_probability", "ekf.mode", "isam2.huber_k", "isam2.reprojection_probability",
+                "isam2.relinearize_skip", "isam2.relinearize_threshold", "isam2.online_covariance_every")
+
+
 def matched(cfg, num_frames: int):
     """The configuration of the EKF-vs-smoother check: both backends share the noise models, priors and
     disparity/depth gates, neither has an outlier gate or a robust kernel (they test and weigh

@@ -80,6 +80,12 @@ def _plain(obj):
     return obj
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 @contextlib.contextmanager
 def staged_file(path: Path):
     """Yield a temporary path beside ``path``; it replaces ``path`` only if the block succeeds."""
@@ -89,6 +95,7 @@ def staged_file(path: Path):
     os.close(fd)
     try:
         yield Path(tmp)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes it owner-only; a file written in place would not be
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -41,7 +41,14 @@ class Pool:
     def __enter__(self) -> "Pool":
         if self.jobs == 1 and self.scheduler is None:
             return self
-        distributed = _distributed()
+        try:
+            self._connect(_distributed())
+        except BaseException:  # a failed start (or Ctrl-C during it) closes what did start
+            self._stack.close()
+            raise
+        return self
+
+    def _connect(self, distributed) -> None:
         if self.scheduler is not None:
             try:
                 self.client = self._stack.enter_context(distributed.Client(self.scheduler, timeout=CONNECT_TIMEOUT_S))
@@ -59,7 +66,6 @@ class Pool:
                     n_workers=self.jobs, threads_per_worker=1, processes=True, dashboard_address=None,
                     silence_logs=logging.ERROR))
             self.client = self._stack.enter_context(distributed.Client(cluster))
-        return self
 
     def __exit__(self, *exc) -> bool:
         self._stack.close()

@@ -15,6 +15,8 @@ already there with status ``ok`` (resume); a changed SPEC or config gives new ke
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import itertools
 import json
@@ -23,11 +25,12 @@ import socket
 import time
 import tomllib
 from dataclasses import dataclass, field
+from importlib import metadata
 from pathlib import Path
 
 from tqdm import tqdm
 
-from vislam.bench import config as config_mod, parallel
+from vislam.bench import config as config_mod, files, parallel
 from vislam.core import datasets
 from vislam.core.errors import ConfigError, VislamError
 
@@ -39,7 +42,11 @@ READS = {"deadreckon": {"noise.process_noise", "noise.prior_sigma", "noise.veloc
 
 
 def reads(backend: str, key: str) -> bool:
-    """Whether ``backend`` reads the config key ``section.name``."""
+    """Whether ``backend`` reads the config key ``section.name`` (the check sets some keys itself)."""
+    from vislam.bench.consistency import MATCHED_KEYS
+
+    if backend == CHECK and key in MATCHED_KEYS:
+        return False
     return key in READS[backend] or key.partition(".")[0] in READS[backend]
 SPEC_KEYS = ("datasets", "backends", "seeds", "grid", "config", "preset", "max_frames", "feature_stride")
 
@@ -68,9 +75,19 @@ def _list(values: dict, key: str, kind, default=None) -> list:
         raise ConfigError(f"sweep spec: '{key}' must be a non-empty list")
     if kind is not None and not all(isinstance(v, kind) and not isinstance(v, bool) for v in value):
         raise ConfigError(f"sweep spec: every entry of '{key}' must be a {kind.__name__}")
-    if len(set(map(json.dumps, value))) != len(value):
-        raise ConfigError(f"sweep spec: '{key}' lists a value twice")
     return value
+
+
+def flat(grid: dict, prefix: str = "") -> dict:
+    """``{"ekf": {"linearisation": [...]}}`` (a ``[grid.ekf]`` table, or unquoted dotted keys) and
+    ``{"ekf.linearisation": [...]}`` alike -> the latter."""
+    out = {}
+    for key, value in grid.items():
+        if isinstance(value, dict):
+            out.update(flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
 
 
 def nested(key: str, value) -> dict:
@@ -121,14 +138,20 @@ def load_spec(path: Path) -> Spec:
     if bad:
         raise ConfigError(f"sweep spec: unknown backend(s) {', '.join(bad)} (backends: {', '.join(backends())})")
     seeds = _list(values, "seeds", int, default=[0])
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError("sweep spec: 'seeds' lists a value twice")
     grid = values.get("grid", {})
     if not isinstance(grid, dict):
         raise ConfigError("sweep spec: [grid] must be a table of \"section.key\" = [values]")
+    grid = flat(grid)
     grid = {key: _list(grid, key, None) for key in grid}
     base_path = values.get("config")
     if base_path is not None and not Path(base_path).is_absolute():
         base_path = path.parent / base_path
     base = config_mod.load(base_path, values.get("preset", "default"))
+    for key, options in grid.items():  # as the config reads them: 1 and 1.0 are one value
+        if len({configure(base, {key: v}) for v in options}) != len(options):
+            raise ConfigError(f"sweep spec: '{key}' lists a value twice")
     for point in combinations(grid):  # every combination is a valid config, or nothing runs
         configure(base, point)
     stride, frames = values.get("feature_stride", 1), values.get("max_frames")
@@ -138,9 +161,30 @@ def load_spec(path: Path) -> Spec:
     return Spec(tuple(names), tuple(paths), tuple(chosen), tuple(seeds), grid, base, frames, stride)
 
 
+LABELS = ("dataset", "backend", "seed", "params")  # what a result line is reported under
+
+
+def stamp(path: str) -> list | None:
+    """A data file's size and modification time (a rewritten file gives new task keys); None for a built-in."""
+    try:
+        info = os.stat(path)
+    except FileNotFoundError:  # a built-in, or a file gone since the SPEC was checked (its task fails)
+        return None
+    return [info.st_size, info.st_mtime_ns]
+
+
+def version() -> str:
+    try:
+        return metadata.version("vislam")
+    except metadata.PackageNotFoundError:  # run from a source tree that is not installed
+        return "unknown"
+
+
 def task_key(task: dict) -> str:
-    """A hash of everything a task's result depends on."""
+    """A hash of what a task's result depends on: the data (path and `stamp`), backend, seed, config,
+    selection and the vislam version (a code change within a version is not seen: use a new DIR)."""
     plain = {k: task[k] for k in ("path", "backend", "seed", "config", "max_frames", "feature_stride")}
+    plain.update(stamp=stamp(task["path"]), version=version())
     return hashlib.sha256(json.dumps(plain, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -186,7 +230,7 @@ def _metrics(dataset, backend: str, cfg) -> dict:
 
 def run_task(task: dict) -> dict:
     """One task, anywhere: load, run, measure. Any failure is recorded in the result, never raised."""
-    line = {k: task[k] for k in ("key", "dataset", "backend", "seed", "params")}
+    line = {k: task[k] for k in ("key", *LABELS)}
     line["worker"] = f"{socket.gethostname()}:{os.getpid()}"
     t0 = time.perf_counter()
     try:
@@ -211,8 +255,9 @@ def read_results(path: Path) -> list[dict]:
         except json.JSONDecodeError:
             continue
     if text and (not text.endswith("\n") or len(lines) != len(text.splitlines())):
-        with open(path, "w") as f:  # rewrite without the torn line, so that appends start on a line of their own
-            f.writelines(json.dumps(line) + "\n" for line in lines)
+        # rewritten without the torn line (atomically), so that appends start on a line of their own
+        with files.staged_file(path) as tmp:
+            tmp.write_text("".join(json.dumps(line) + "\n" for line in lines))
     return lines
 
 
@@ -229,18 +274,36 @@ def sweep(spec: Spec, out: Path, jobs: int = 1, scheduler: str | None = None, pr
     out = Path(out)
     results = out / RESULTS
     todo = tasks(spec)
-    done = {k for k, line in latest(read_results(results)).items() if line.get("status") == "ok"}
-    pending = [t for t in todo if t["key"] not in done]
+
+    def unfinished() -> list[dict]:
+        done = {k for k, line in latest(read_results(results)).items() if line.get("status") == "ok"}
+        return [t for t in todo if t["key"] not in done]
+
+    pending = unfinished()
     show = progress if progress is not None else os.isatty(2)
     with parallel.Pool(jobs if pending else 1, scheduler if pending else None) as pool:
         out.mkdir(parents=True, exist_ok=True)
-        _run(pool, pending, results, tqdm(total=len(todo), initial=len(todo) - len(pending), desc="sweep",
-                                          unit="task", disable=not show))
-    lines = latest(read_results(results))
-    finished = [lines[t["key"]] for t in todo if t["key"] in lines]  # in the SPEC's order
-    sweep_report.write(out, spec, finished)
+        with _locked(out):
+            pending = unfinished()  # again, under the lock
+            _run(pool, pending, results, tqdm(total=len(todo), initial=len(todo) - len(pending), desc="sweep",
+                                              unit="task", disable=not show))
+            lines = latest(read_results(results))
+            # in the SPEC's order, under the SPEC's labels (a line reused from an earlier SPEC keeps its metrics)
+            finished = [{**lines[t["key"]], **{k: t[k] for k in LABELS}} for t in todo if t["key"] in lines]
+            sweep_report.write(out, spec, finished)
     return {"tasks": len(todo), "skipped": len(todo) - len(pending), "ran": len(pending),
             "failed": sum(line["status"] != "ok" for line in finished)}
+
+
+@contextlib.contextmanager
+def _locked(out: Path):
+    """One sweep at a time in ``out``: an advisory lock on ``out/.lock`` while it runs."""
+    with open(out / ".lock", "w") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise ConfigError(f"another vislam sweep is writing {out}") from None
+        yield
 
 
 def _run(pool: parallel.Pool, pending: list[dict], results: Path, bar) -> None:
@@ -249,7 +312,7 @@ def _run(pool: parallel.Pool, pending: list[dict], results: Path, bar) -> None:
         for i, line in pool.as_completed(run_task, pending):
             if isinstance(line, BaseException):  # the task's workers kept dying: Dask gave up on it
                 task = pending[i]
-                line = {**{k: task[k] for k in ("key", "dataset", "backend", "seed", "params")},
+                line = {**{k: task[k] for k in ("key", *LABELS)},
                         "status": "failed", "error": f"{type(line).__name__}: {line}"}
             f.write(json.dumps(line) + "\n")
             f.flush()

@@ -111,6 +111,9 @@ def write(out: Path, spec, lines: list[dict]) -> None:
 
     by = varied(spec)
     write_csv(out / "summary.csv", lines, by)
+    for old in out.glob("box_*.png"):  # of metrics an earlier SPEC had
+        if old.stem.removeprefix("box_") not in present(lines):
+            old.unlink()
     groups = grouped(lines, by)
     failed = [line for line in lines if line["status"] != "ok"]
     intro = (f"{len(lines)} tasks ({len(failed)} failed): datasets {', '.join(spec.datasets)}; backends "

@@ -61,6 +61,7 @@ def metrics_by_key(out: Path) -> dict[str, dict]:
     ('datasets = ["synthetic"]\nbackends = ["ekf"]\n[grid]\n"noise.pixel_sigma" = []\n', "'noise.pixel_sigma' must be a non-empty list"),
     ('datasets = ["synthetic"]\nbackends = ["ekf"]\n[grid]\n"noise.pixel_sigma" = ["one"]\n', "must be a number"),
     ('datasets = ["synthetic"]\nbackends = ["ekf"]\nseeds = [0, 0]\n', "'seeds' lists a value twice"),
+    ('datasets = ["synthetic"]\nbackends = ["ekf"]\n[grid]\n"noise.pixel_sigma" = [1, 1.0]\n', "'noise.pixel_sigma' lists a value twice"),
     ('datasets = ["synthetic"]\nbackends = ["ekf"]\n[grid]\npixel_sigma = [1.0]\n', "must be section.key"),
     ('datasets = "synthetic"\n', "'datasets' must be a non-empty list"),
     ('datasets = [\n', "not valid TOML"),
@@ -104,11 +105,73 @@ def test_relative_paths_are_the_specs_and_a_base_config_changes_the_keys(tmp_pat
     assert b["config"]["noise"]["pixel_sigma"] == 1.5 and a["key"] != b["key"]
 
 
+def test_grid_keys_may_be_tables_or_dotted_and_the_check_does_not_vary_what_it_sets(tmp_path):
+    quoted = sweep.load_spec(write_spec(tmp_path, SMALL))
+    for text in (SMALL.replace('"ekf.linearisation"', "ekf.linearisation"),
+                 SMALL.replace('[grid]\n"ekf.linearisation"', "[grid.ekf]\nlinearisation")):
+        assert [t["key"] for t in sweep.tasks(sweep.load_spec(write_spec(tmp_path, text)))] == \
+            [t["key"] for t in sweep.tasks(quoted)]
+    spec = sweep.load_spec(write_spec(tmp_path, 'datasets = ["synthetic-small"]\nbackends = ["consistency"]\n'
+                                      '[grid]\n"isam2.huber_k" = [1.0, 5.0]\n"ekf.linearisation" = ["standard", "fej"]\n'))
+    tasks = sweep.tasks(spec)
+    assert [t["params"] for t in tasks] == [{"ekf.linearisation": "standard"}, {"ekf.linearisation": "fej"}]
+
+
+def test_the_checks_matched_configuration_sets_the_keys_it_claims():
+    from vislam.bench import config, consistency
+
+    base = config.resolve()
+    changed = {"ekf.chi2_probability": 0.5, "ekf.mode": "mapping", "isam2.huber_k": 9.0,
+               "isam2.reprojection_probability": 0.5, "isam2.relinearize_skip": 7, "isam2.relinearize_threshold": 0.7,
+               "isam2.online_covariance_every": 3}
+    assert set(changed) == set(consistency.MATCHED_KEYS)
+    for key, value in changed.items():
+        assert consistency.matched(sweep.configure(base, {key: value}), 100) == consistency.matched(base, 100), key
+    assert consistency.matched(sweep.configure(base, {"isam2.huber_k": 9.0}), 100) != sweep.configure(base, {"isam2.huber_k": 9.0})
+
+
+def test_a_rewritten_data_file_gives_new_keys(tmp_path):
+    assert main(["synth", str(tmp_path / "d.npz"), "--size", "small", "--frames", "10"]) == 0
+    spec = write_spec(tmp_path, 'datasets = ["d.npz"]\nbackends = ["deadreckon"]\n')
+    (before,) = sweep.tasks(sweep.load_spec(spec))
+    os.utime(tmp_path / "d.npz", ns=(0, 10**9))
+    (after,) = sweep.tasks(sweep.load_spec(spec))
+    assert before["key"] != after["key"]
+
+
+def test_results_reused_by_a_new_spec_are_reported_under_its_labels(tmp_path):
+    out = tmp_path / "out"
+    base = 'datasets = ["synthetic-small"]\nbackends = ["ekf"]\nseeds = [0]\nmax_frames = 8\n'
+    assert sweep.sweep(sweep.load_spec(write_spec(tmp_path, base)), out, progress=False)["ran"] == 1
+    wider = base + '[grid]\n"noise.pixel_sigma" = [1.0, 2.0]\n'  # 1.0 is the default: the task above
+    assert sweep.sweep(sweep.load_spec(write_spec(tmp_path, wider)), out, progress=False) == \
+        {"tasks": 2, "skipped": 1, "ran": 1, "failed": 0}
+    with open(out / "summary.csv") as f:
+        assert [r["noise.pixel_sigma"] for r in csv.DictReader(f)] == ["1.0", "2.0"]
+
+
+def test_one_sweep_at_a_time_in_a_folder_and_its_files_are_readable(tmp_path):
+    import fcntl
+    import stat
+
+    spec = sweep.load_spec(write_spec(tmp_path, 'datasets = ["synthetic-small"]\nbackends = ["deadreckon"]\nmax_frames = 3\n'))
+    out = tmp_path / "out"
+    sweep.sweep(spec, out, progress=False)
+    mask = os.umask(0)
+    os.umask(mask)
+    for name in ("summary.csv", "report.md", "report.html", "box_ate_m.png"):
+        assert stat.S_IMODE((out / name).stat().st_mode) == 0o666 & ~mask, name
+    with open(out / ".lock", "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(ConfigError, match="another vislam sweep is writing"):
+            sweep.sweep(spec, out, progress=False)
+
+
 @pytest.mark.slow
-def test_a_local_cluster_gives_the_metrics_of_a_run_here(tmp_path, cluster):
+def test_a_local_cluster_gives_the_metrics_of_a_run_here(tmp_path):
     spec = sweep.load_spec(write_spec(tmp_path))
     here = sweep.sweep(spec, tmp_path / "here", jobs=1, progress=False)
-    there = sweep.sweep(spec, tmp_path / "there", scheduler=cluster.scheduler_address, progress=False)
+    there = sweep.sweep(spec, tmp_path / "there", jobs=2, progress=False)
     assert here == there == {"tasks": 8, "skipped": 0, "ran": 8, "failed": 0}
     a, b = metrics_by_key(tmp_path / "here"), metrics_by_key(tmp_path / "there")
     assert a.keys() == b.keys()
@@ -119,6 +182,8 @@ def test_a_local_cluster_gives_the_metrics_of_a_run_here(tmp_path, cluster):
         assert deterministic.keys() == {k for k in b[key]["metrics"] if k not in TIMED}
         for k, v in deterministic.items():
             assert b[key]["metrics"][k] == pytest.approx(v, rel=1e-9, abs=1e-12), (line["backend"], k)
+    by_seed = {line["seed"]: line["metrics"]["ate_m"] for line in a.values() if line["backend"] == "deadreckon"}
+    assert by_seed[0] != by_seed[1]  # the seed redraws the drive
 
 
 def test_the_same_sweep_again_runs_nothing_and_rewrites_the_report(tmp_path):
