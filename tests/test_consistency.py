@@ -153,14 +153,23 @@ def test_check_fails_for_a_sign_flipped_jacobian(fixed_drive, fixed_runs, linear
         assert any(check in f for f in report.failures), report
 
 
+# Seeds of the Monte Carlo tests. The mean over time of the ANEES of N runs lies within the two-sided
+# 95% bounds of one instant's ANEES, chi2(6N)/N (the time average only narrows it), so a consistent EKF
+# passes. A covariance shrunk by a factor c multiplies the ANEES by c: from 6, c = 1.7 gives 10.2, above
+# N = 10's upper bound 8.33 but within N = 3's 10.5 (three runs could miss it). Measured on seeds 0-9:
+# fej 6.84 and invariant 6.78, shrunk 11.6 and 11.5.
+MC_RUNS = 10
+
+
 def test_monte_carlo_cli(tmp_path, capsys):
     out = tmp_path / "mc"
-    args = ["consistency", "synthetic-small", "--runs", "3", "--jobs", "2", "--landmark-range", "20", "--out", str(out)]
+    args = ["consistency", "synthetic-small", "--runs", str(MC_RUNS), "--jobs", "2", "--landmark-range", "20",
+            "--out", str(out)]
     assert main(args) == 0
     text = capsys.readouterr().out
     assert "mean ANEES" in text and all(name in text for name in LINEARISATIONS)
     assert (out / "anees.png").is_file() and "data:image/png;base64," in (out / "report.html").read_text()
-    lo, hi = consistency.chi2.mean_bounds(6, 3)
+    lo, hi = consistency.chi2.mean_bounds(6, MC_RUNS)
     report = (out / "report.md").read_text()
     assert f"[{lo:.2f}, {hi:.2f}]" in report and "up to 20 m" in report
     assert "ekf" in tomllib.loads((out / "config.toml").read_text())
@@ -168,6 +177,22 @@ def test_monte_carlo_cli(tmp_path, capsys):
     for name in CONSISTENT:  # even over 12 s the standard EKF's overconfidence shows
         assert summary[name]["anees_mean"] < summary["standard"]["anees_mean"]
         assert lo <= summary[name]["anees_mean"] <= hi
+
+
+def test_the_monte_carlo_bounds_catch_a_1_7x_overconfident_ekf(monkeypatch):
+    """The test above, with every pose covariance of the EKF divided by 1.7 (runs here, in order)."""
+    run = runner.run
+
+    def overconfident(*args, **kwargs):
+        result = run(*args, **kwargs)
+        result.estimate.pose_cov = result.estimate.pose_cov / 1.7
+        return result
+
+    monkeypatch.setattr(runner, "run", overconfident)
+    mc = consistency.monte_carlo(config.resolve(), MC_RUNS, frames=120, variants=CONSISTENT, landmark_range=20.0)
+    lo, hi = mc["bounds"]
+    for name in CONSISTENT:
+        assert mc["summary"][name]["anees_mean"] > hi, (name, mc["summary"][name])
 
 
 def test_monte_carlo_cli_rejects_a_bad_range(tmp_path, capsys):
