@@ -373,3 +373,21 @@ def test_online_is_each_pose_right_after_its_frame_and_smoothed_is_the_end(tiny_
     np.testing.assert_allclose(est.world_T_imu[k], upto.isam.calculateEstimatePose3(factors.X(k)).matrix(), atol=1e-12)
     assert np.abs(est.smoothed_world_T_imu[k] - est.world_T_imu[k]).max() > 1e-4  # later frames moved it
     np.testing.assert_allclose(est.smoothed_world_T_imu[-1], est.world_T_imu[-1], atol=0.05)
+
+
+@pytest.mark.slow
+def test_forced_relinearisation_pays_for_its_second_update():
+    """``ISAM2Config.relinearize_landmark_m``: a second iSAM2 update on a frame after which a landmark
+    it saw sits more than 1 m from its linearisation point. It must buy its cost (03.npz: 19.7 s against
+    17.2 s without): the online estimate between relinearisations is otherwise built on stale
+    linearisations of far landmarks. Over the small drive's seeds 0-4, without it the mean online ATE
+    is at least 20% larger (measured: 1.31x, 0.088 m against 0.116 m); relinearising at every update
+    instead (skip 1) is as accurate but costs 30.9 s on 03.npz."""
+    ates = {1.0: [], None: []}
+    for seed in range(5):
+        d = synthetic.generate(synthetic.preset("small", seed=seed))
+        for limit in ates:
+            sm = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(),
+                                    ISAM2Config(relinearize_landmark_m=limit)), d)
+            ates[limit].append(_ate(sm.result().world_T_imu, d.gt_world_T_imu))
+    assert np.mean(ates[None]) >= 1.2 * np.mean(ates[1.0]), ates
