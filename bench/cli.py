@@ -78,7 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("synth", help="write a synthetic drive with ground truth (2019/2020 layout)")
     p.add_argument("out", type=Path, metavar="OUT.npz")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--size", default="default", help="the generator's preset: small, default, biased or large (the size of 10.npz)")
+    p.add_argument("--size", default="default", help="the generator's preset: small, default or large (the size of 10.npz)")
     p.add_argument("--frames", type=int, default=None, help="frames of the drive (at least 2)")
     p.add_argument("--outliers", type=float, default=None, metavar="FRACTION", help="fraction of outlier observations")
 
