@@ -256,20 +256,29 @@ def write_report(out, mc: dict, cfg) -> None:
 
 
 # The keys `matched` sets whatever the configuration says (so a sweep does not vary them for the check).
-MATCHED_KEYS = ("ekf.chi2_probability", "ekf.mode", "isam2.huber_k", "isam2.reprojection_probability",
+MATCHED_KEYS = ("ekf.mode", "isam2.huber_k", "isam2.reprojection_probability", "isam2.reprojection_floor_px",
                 "isam2.relinearize_skip", "isam2.relinearize_threshold", "isam2.online_covariance_every")
 
 
 def matched(cfg, num_frames: int):
-    """The configuration of the EKF-vs-smoother check: both backends share the noise models, priors and
-    disparity/depth gates, neither has an outlier gate or a robust kernel (they test and weigh
-    different things), and the smoother relinearises every update and samples ~20 online pose
-    covariances, so that its online estimate is the reference the EKF should match."""
+    """The configuration of the EKF-vs-smoother check. Both backends share the noise models, priors,
+    disparity/depth gates and one outlier test: an observation of a known landmark whose 4-dof
+    residual fails the chi2(4) quantile of ``cfg.ekf.chi2_probability`` is rejected (the EKF's
+    innovation test; iSAM2's test of the reprojection at the predicted pose, without its pixel floor;
+    None: neither tests). The tests differ in their covariance: the EKF's holds the joint pose and
+    landmark covariance, iSAM2's the landmark's triangulation covariance and one step of process
+    noise, so the EKF rejects more (its counts are in the report). Without any test the EKF diverges on
+    drives with landmarks to 60 m (one-frame triangulations far from Gaussian) where the smoother does
+    not, so the check would compare a diverged filter. Neither has a robust kernel (Huber weighs what the
+    EKF cannot), and the smoother relinearises every update and samples ~20 online pose covariances, so
+    that its online estimate is the reference the EKF should match."""
+    p = cfg.ekf.chi2_probability
     return dataclasses.replace(
         cfg,
-        ekf=dataclasses.replace(cfg.ekf, chi2_probability=None, mode="slam"),
-        isam2=dataclasses.replace(cfg.isam2, huber_k=None, reprojection_probability=None, relinearize_skip=1,
-                                  relinearize_threshold=0.01, online_covariance_every=max(1, num_frames // 20)),
+        ekf=dataclasses.replace(cfg.ekf, mode="slam"),
+        isam2=dataclasses.replace(cfg.isam2, huber_k=None, reprojection_probability=p, reprojection_floor_px=0.0,
+                                  relinearize_skip=1, relinearize_threshold=0.01,
+                                  online_covariance_every=max(1, num_frames // 20)),
     )
 
 

@@ -1,10 +1,9 @@
 """Regression: the EKF stays consistent with the iSAM2 smoother; the checks can fail; Monte Carlo NEES.
 
-Both backends share the noise models, priors and the disparity/depth gates; the chi-square gates are
-off on both (the EKF's tests the innovation with its joint covariance, the smoother's the reprojection
-at the predicted pose, so on real data they reject different observations), the smoother runs without
-the Huber kernel (the EKF has none) and relinearises every update, so that its online estimate is the
-reference the EKF should match. The fixed drive keeps its landmarks within 20 m, where a stereo triangulation is
+Both backends run the check's configuration (`consistency.matched`): the same noise models, priors,
+disparity/depth gates and chi-square outlier test (the EKF's on the innovation with its joint
+covariance, the smoother's on the reprojection at the predicted pose), no Huber kernel, and a
+smoother that relinearises every update, so that its online estimate is the reference the EKF should match. The fixed drive keeps its landmarks within 20 m, where a stereo triangulation is
 close to Gaussian (at 60 m, 1 px of disparity noise is ~16% of depth; the Monte Carlo measures that).
 
 The EKF linearisations that keep the global transform unobservable (first-estimates Jacobians and the
@@ -32,14 +31,9 @@ CONSISTENT = ("fej", "invariant")
 
 
 def matched_config(max_depth=120.0):
+    """The check's own configuration (`consistency.matched`) for the drives below (120-135 frames)."""
     cfg = config.load()
-    return dataclasses.replace(
-        cfg,
-        noise=dataclasses.replace(cfg.noise, max_depth=max_depth),
-        ekf=dataclasses.replace(cfg.ekf, chi2_probability=None),
-        isam2=dataclasses.replace(cfg.isam2, huber_k=None, reprojection_probability=None, relinearize_skip=1,
-                                  relinearize_threshold=0.01, online_covariance_every=6),
-    )
+    return consistency.matched(dataclasses.replace(cfg, noise=dataclasses.replace(cfg.noise, max_depth=max_depth)), 120)
 
 
 CFG = matched_config()
@@ -118,7 +112,7 @@ def test_covariance_ratios_are_the_generalised_eigenvalues(fixed_runs):
 
 # A 10x shrunk covariance trips the covariance checks of every linearisation, and the d2 tail and
 # map checks of the standard EKF, which sits nearer their limits.
-SHRUNK_TRIPS = {"standard": ("95th percentile", "common landmarks"), "fej": ("covariance is below", "landmark covariances"),
+SHRUNK_TRIPS = {"standard": ("pose d2 median", "common landmarks"), "fej": ("covariance is below", "landmark covariances"),
                 "invariant": ("covariance is below", "landmark covariances")}
 
 
@@ -149,7 +143,9 @@ def test_check_fails_for_a_sign_flipped_jacobian(fixed_drive, fixed_runs, linear
             mock.patch.object(invariant, "jacobians", flipped_invariant):
         corrupted = runner.run(fixed_drive, "ekf", with_linearisation(CFG, linearisation)).estimate
     report = consistency.compare(corrupted, fixed_runs["isam2"])
-    for check in ("median", "95th percentile", "common landmarks", "trajectory difference"):
+    # (The shared outlier test rejects what the flipped Jacobian corrupts most: the FEJ trajectory stays
+    # within 1% of the distance, 0.71 m of 87 m, so the trajectory check need not trip.)
+    for check in ("pose d2 median", "95th percentile", "common landmarks", "covariance is below"):
         assert any(check in f for f in report.failures), report
 
 

@@ -113,6 +113,9 @@ def test_grid_keys_may_be_tables_or_dotted_and_the_check_does_not_vary_what_it_s
             [t["key"] for t in sweep.tasks(quoted)]
     spec = sweep.load_spec(write_spec(tmp_path, 'datasets = ["synthetic-small"]\nbackends = ["consistency"]\n'
                                       '[grid]\n"isam2.huber_k" = [1.0, 5.0]\n"ekf.linearisation" = ["standard", "fej"]\n'))
+    shared = sweep.tasks(sweep.load_spec(write_spec(tmp_path, 'datasets = ["synthetic-small"]\nbackends = ["consistency"]\n'
+                                                    '[grid]\n"ekf.chi2_probability" = [0.99, 0.999]\n')))
+    assert len(shared) == 2  # the gate both backends share in the check is the EKF's
     tasks = sweep.tasks(spec)
     assert [t["params"] for t in tasks] == [{"ekf.linearisation": "standard"}, {"ekf.linearisation": "fej"}]
 
@@ -121,8 +124,8 @@ def test_the_checks_matched_configuration_sets_the_keys_it_claims():
     from vislam.bench import config, consistency
 
     base = config.resolve()
-    changed = {"ekf.chi2_probability": 0.5, "ekf.mode": "mapping", "isam2.huber_k": 9.0,
-               "isam2.reprojection_probability": 0.5, "isam2.relinearize_skip": 7, "isam2.relinearize_threshold": 0.7,
+    changed = {"ekf.mode": "mapping", "isam2.huber_k": 9.0, "isam2.reprojection_probability": 0.5,
+               "isam2.reprojection_floor_px": 3.0, "isam2.relinearize_skip": 7, "isam2.relinearize_threshold": 0.7,
                "isam2.online_covariance_every": 3}
     assert set(changed) == set(consistency.MATCHED_KEYS)
     for key, value in changed.items():
