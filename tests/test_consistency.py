@@ -218,3 +218,15 @@ def test_consistency_cli_checks_any_dataset(tmp_path, capsys):
     assert main(["consistency", str(out / "config.toml"), "--runs", "3", "--out", str(tmp_path / "x")]) == 2
     assert main(["consistency", "synthetic-small", "--landmark-range", "20", "--out", str(tmp_path / "y")]) == 2
     assert main(["consistency", "synthetic-small", "--runs", "3", "--linearisation", "fej", "--out", str(tmp_path / "z")]) == 2
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_on_drives_with_landmarks_to_60_m_the_invariant_ekf_passes_and_the_standard_fails(seed):
+    """`vislam consistency` on the generator's small drive (landmarks to 60 m, a velocity bias), the
+    default noise model, its shared outlier test. Without that test the invariant EKF diverges on
+    seeds 2 and 4 of 0-4 (trajectory differences of 6.0 and 16.5 m); with it, it passes on all five
+    and the standard EKF fails on all five (pose covariance ratios 0.40-0.73)."""
+    dataset = datasets.load("synthetic-small", seed=seed)
+    assert consistency.check(dataset, config.resolve(linearisation="invariant"))[0].passed
+    assert not consistency.check(dataset, config.resolve(linearisation="standard"))[0].passed
