@@ -5,6 +5,7 @@ the statistics over runs."""
 import csv
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -14,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import real_file
 from vislam.bench import parallel, sweep
 from vislam.bench.cli import main
 from vislam.core.errors import ClusterError, ConfigError
@@ -339,3 +341,18 @@ def test_local_workers_keep_glibcs_malloc_defaults(monkeypatch):
 def test_scheduler_is_a_monte_carlo_flag_of_consistency(capsys):
     assert main(["consistency", "synthetic", "--scheduler", "tcp://127.0.0.1:9"]) == 2
     assert "--scheduler: only with --runs" in capsys.readouterr().err
+
+
+def test_the_readmes_spec_is_a_valid_sweep(tmp_path):
+    """The README's SPEC, its course file named by where this checkout's ../shared/data is."""
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    (block,) = re.findall(r"```toml\n(datasets = .*?)```", readme, flags=re.S)
+    data = real_file("0027.npz")
+    spec = sweep.load_spec(write_spec(tmp_path, block.replace('"../shared/data/0027.npz"', json.dumps(str(data)))))
+    assert spec.backends == ("deadreckon", "ekf", "isam2", "consistency")
+    counts = {}
+    for t in sweep.tasks(spec):
+        counts[t["backend"]] = counts.get(t["backend"], 0) + 1
+    # 3 seeds of synthetic, one run of each file; dead reckoning reads neither grid key, iSAM2 the pixel
+    # sigma, the EKF and the check both (2 x 2)
+    assert counts == {"deadreckon": 3 + 1 + 1, "isam2": 6 + 2 + 2, "ekf": 12 + 4 + 4, "consistency": 12 + 4 + 4}
