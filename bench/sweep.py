@@ -132,6 +132,7 @@ def load_spec(path: Path) -> Spec:
         file = Path(name) if Path(name).is_absolute() else path.parent / name
         if not file.is_file():
             raise ConfigError(f"sweep spec: no such file or built-in dataset: {name} (looked for {file})")
+        datasets.check_layout(file)  # a file of no known layout stops the sweep before it starts
         paths.append(str(file.resolve()))
     chosen = _list(values, "backends", str)
     bad = [b for b in chosen if b not in backends()]

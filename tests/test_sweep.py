@@ -323,6 +323,15 @@ def test_jobs_and_scheduler_exclude_each_other(tmp_path, capsys):
     assert "not allowed with argument" in capsys.readouterr().err
 
 
+def test_a_data_file_of_no_known_layout_stops_the_sweep_before_it_starts(tmp_path, capsys):
+    np.savez(tmp_path / "odd.npz", stuff=np.zeros(3))
+    out = tmp_path / "out"
+    code = main(["sweep", str(write_spec(tmp_path, 'datasets = ["odd.npz"]\nbackends = ["ekf"]\n')), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and "odd.npz: not a known layout" in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
 def test_a_missing_spec_is_a_config_error(tmp_path):
     with pytest.raises(ConfigError):
         sweep.load_spec(tmp_path / "missing.toml")

@@ -47,6 +47,26 @@ def detect_layout(keys: frozenset[str], name: str):
     raise DatasetError(f"{name}: not a known layout; closest is {closest.RELEASE}, which lacks key(s) {missing}")
 
 
+def open_source(path: Path) -> NpzSource | DictSource:
+    """The arrays of a data file (a `.npz` is read lazily), or a `DatasetError` naming what is wrong."""
+    if not path.is_file():
+        raise DatasetError(f"no such file or built-in dataset: {path} (built-ins: {', '.join(BUILTINS)})")
+    if path.suffix == ".npz":
+        return NpzSource(path)
+    if path.suffix == ".npy":
+        return DictSource.from_npy(path)
+    raise DatasetError(f"{path.name}: unsupported file type '{path.suffix}' (expected .npz or .npy)")
+
+
+def check_layout(path: Path) -> str:
+    """The release whose layout the file at ``path`` has, from its keys alone (cheap for a `.npz`)."""
+    source = open_source(Path(path))
+    try:
+        return detect_layout(source.keys, Path(path).name).RELEASE
+    finally:
+        source.close()
+
+
 def load(spec: str | Path, feature_stride: int = 1, max_frames: int | None = None,
          frame_range: tuple[int, int] | None = None, truth: str | Path | None = None, find_truth: bool = True,
          seed: int | None = None) -> Dataset:
@@ -66,14 +86,7 @@ def load(spec: str | Path, feature_stride: int = 1, max_frames: int | None = Non
         dataset = BUILTINS[spec_str][1]()
     else:
         path = Path(spec)
-        if not path.is_file():
-            raise DatasetError(f"no such file or built-in dataset: {spec_str} (built-ins: {', '.join(BUILTINS)})")
-        if path.suffix == ".npz":
-            source = NpzSource(path)
-        elif path.suffix == ".npy":
-            source = DictSource.from_npy(path)
-        else:
-            raise DatasetError(f"{path.name}: unsupported file type '{path.suffix}' (expected .npz or .npy)")
+        source = open_source(path)
         try:
             dataset = detect_layout(source.keys, path.name).load(source)
         finally:
