@@ -78,18 +78,29 @@ def _label(key: tuple, by: list[str]) -> str:
 
 
 def box_plot(path: Path, metric: str, groups: dict[tuple, list[dict]], by: list[str]) -> None:
+    """One box per group, a panel per dataset (each on its own scale: a drive of 1 km and one of 80 m
+    do not share an axis)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     keys = [k for k, g in groups.items() if values(g, metric).size]
-    fig, ax = plt.subplots(figsize=(8, 1.0 + 0.38 * len(keys)))
-    ax.boxplot([values(groups[k], metric) for k in keys], orientation="horizontal", widths=0.6)
-    ax.set_yticks(range(1, len(keys) + 1), [_label(k, by) for k in keys], fontsize=7)
-    ax.invert_yaxis()
-    ax.set_xlabel(METRICS[metric])
-    ax.grid(axis="x", alpha=0.3)
+    panels: dict[str, list[tuple]] = {}
+    for k in keys:  # k[0] is the dataset (`sweep.varied`)
+        panels.setdefault(k[0], []).append(k)
+    fig, axes = plt.subplots(len(panels), 1, squeeze=False, figsize=(8, 0.6 + 0.38 * len(keys) + 0.5 * len(panels)),
+                             height_ratios=[len(v) for v in panels.values()])
+    for ax, (dataset, rows) in zip(axes[:, 0], panels.items()):
+        ax.boxplot([values(groups[k], metric) for k in rows], orientation="horizontal", widths=0.6)
+        for i, k in enumerate(rows, start=1):  # every run, over its box
+            v = values(groups[k], metric)
+            ax.plot(v, np.full(v.size, i), ".", color="tab:blue", alpha=0.6, ms=4)
+        ax.set_yticks(range(1, len(rows) + 1), [_label(k[1:], by[1:]) for k in rows], fontsize=7)
+        ax.invert_yaxis()
+        ax.set_title(dataset, fontsize=8, loc="left")
+        ax.grid(axis="x", alpha=0.3)
+    axes[-1, 0].set_xlabel(METRICS[metric])
     fig.tight_layout()
     with files.staged_file(path) as tmp:
         fig.savefig(tmp, dpi=100, format="png")
