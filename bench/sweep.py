@@ -35,6 +35,7 @@ from vislam.core import datasets
 from vislam.core.errors import ConfigError, VislamError
 
 RESULTS = "results.jsonl"
+SPEC_KEYS = ("datasets", "backends", "seeds", "grid", "config", "preset", "max_frames", "feature_stride")
 CHECK = "consistency"  # the EKF-vs-iSAM2 check, a backend of its own in a sweep
 # The config sections (or single keys) each backend reads: a grid key it does not read does not multiply its tasks.
 READS = {"deadreckon": {"noise.process_noise", "noise.prior_sigma", "noise.velocity_bias"}, "ekf": {"noise", "ekf"},
@@ -48,7 +49,6 @@ def reads(backend: str, key: str) -> bool:
     if backend == CHECK and key in MATCHED_KEYS:
         return False
     return key in READS[backend] or key.partition(".")[0] in READS[backend]
-SPEC_KEYS = ("datasets", "backends", "seeds", "grid", "config", "preset", "max_frames", "feature_stride")
 
 
 def backends() -> tuple[str, ...]:
@@ -73,8 +73,11 @@ def _list(values: dict, key: str, kind, default=None) -> list:
     value = values.get(key, default)
     if not isinstance(value, list) or not value:
         raise ConfigError(f"sweep spec: '{key}' must be a non-empty list")
-    if kind is not None and not all(isinstance(v, kind) and not isinstance(v, bool) for v in value):
-        raise ConfigError(f"sweep spec: every entry of '{key}' must be a {kind.__name__}")
+    if kind is not None:  # (grid values are compared as the config reads them, in load_spec)
+        if not all(isinstance(v, kind) and not isinstance(v, bool) for v in value):
+            raise ConfigError(f"sweep spec: every entry of '{key}' must be a {kind.__name__}")
+        if len(set(value)) != len(value):
+            raise ConfigError(f"sweep spec: '{key}' lists a value twice")
     return value
 
 
@@ -139,8 +142,6 @@ def load_spec(path: Path) -> Spec:
     if bad:
         raise ConfigError(f"sweep spec: unknown backend(s) {', '.join(bad)} (backends: {', '.join(backends())})")
     seeds = _list(values, "seeds", int, default=[0])
-    if len(set(seeds)) != len(seeds):
-        raise ConfigError("sweep spec: 'seeds' lists a value twice")
     grid = values.get("grid", {})
     if not isinstance(grid, dict):
         raise ConfigError("sweep spec: [grid] must be a table of \"section.key\" = [values]")
@@ -167,9 +168,11 @@ LABELS = ("dataset", "backend", "seed", "params")  # what a result line is repor
 
 def stamp(path: str) -> list | None:
     """A data file's size and modification time (a rewritten file gives new task keys); None for a built-in."""
+    if path in datasets.BUILTINS:
+        return None
     try:
         info = os.stat(path)
-    except FileNotFoundError:  # a built-in, or a file gone since the SPEC was checked (its task fails)
+    except FileNotFoundError:  # gone since the SPEC was checked: its task fails
         return None
     return [info.st_size, info.st_mtime_ns]
 

@@ -63,6 +63,7 @@ def metrics_by_key(out: Path) -> dict[str, dict]:
     ('datasets = ["synthetic"]\nbackends = ["ekf"]\n[grid]\n"noise.pixel_sigma" = []\n', "'noise.pixel_sigma' must be a non-empty list"),
     ('datasets = ["synthetic"]\nbackends = ["ekf"]\n[grid]\n"noise.pixel_sigma" = ["one"]\n', "must be a number"),
     ('datasets = ["synthetic"]\nbackends = ["ekf"]\nseeds = [0, 0]\n', "'seeds' lists a value twice"),
+    ('datasets = ["synthetic"]\nbackends = ["ekf", "ekf"]\n', "'backends' lists a value twice"),
     ('datasets = ["synthetic"]\nbackends = ["ekf"]\n[grid]\n"noise.pixel_sigma" = [1, 1.0]\n', "'noise.pixel_sigma' lists a value twice"),
     ('datasets = ["synthetic"]\nbackends = ["ekf"]\n[grid]\npixel_sigma = [1.0]\n', "must be section.key"),
     ('datasets = "synthetic"\n', "'datasets' must be a non-empty list"),
