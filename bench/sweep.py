@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
 from vislam.bench import config as config_mod, files, parallel
@@ -210,8 +211,6 @@ def tasks(spec: Spec) -> list[dict]:
 
 def _metrics(dataset, backend: str, cfg) -> dict:
     """Plain numbers of one run (or of the consistency check)."""
-    import numpy as np
-
     from vislam.bench import consistency, harness, runner
 
     if backend == CHECK:
