@@ -9,7 +9,7 @@ import os
 import sys
 from pathlib import Path
 
-from vislam.core.datasets import BUILTINS, LAYOUTS
+from vislam.core.datasets import BUILTINS, GENERATED, LAYOUTS
 from vislam.core.errors import UsageError, VislamError
 from vislam.filters.ekf import LINEARISATIONS
 
@@ -291,14 +291,16 @@ def cmd_consistency(args) -> int:
                                                        else "not with --runs (the Monte Carlo runs every linearisation)"))
     if args.runs is None:
         return check_one(args)
-    if args.data not in ("synthetic", "synthetic-small"):
-        raise UsageError(f"--runs draws the generator's drives: DATA must be synthetic or synthetic-small, got {args.data}")
+    if args.data not in GENERATED:
+        raise UsageError(f"--runs draws the generator's drives: DATA must be {' or '.join(GENERATED)}, got {args.data}")
     if args.runs < 2:
         raise UsageError("--runs must be >= 2")
     if args.landmark_range is not None and not args.landmark_range > 1.0:
         raise UsageError(f"--landmark-range must be above 1 m, got {args.landmark_range}")
     cfg = run_config(args)
-    frames = 120 if args.data == "synthetic-small" else None
+    from vislam.core.datasets import synthetic
+
+    frames = synthetic.PRESETS[GENERATED[args.data]].frames
     mc = consistency.monte_carlo(cfg, args.runs, args.jobs, frames, consistency.VARIANTS, args.landmark_range,
                                  args.scheduler)
     with StagedDir(args.out) as stage:

@@ -122,8 +122,9 @@ def write(out: Path, spec, lines: list[dict]) -> None:
 
     by = varied(spec)
     write_csv(out / "summary.csv", lines, by)
+    metrics = present(lines)
     for old in out.glob("box_*.png"):  # of metrics an earlier SPEC had
-        if old.stem.removeprefix("box_") not in present(lines):
+        if old.stem.removeprefix("box_") not in metrics:
             old.unlink()
     groups = grouped(lines, by)
     failed = [line for line in lines if line["status"] != "ok"]
@@ -132,11 +133,11 @@ def write(out: Path, spec, lines: list[dict]) -> None:
              + "".join(f"; {k} in {', '.join(map(_text, v))}" for k, v in spec.grid.items())
              + f". Grouped by {', '.join(by)}; statistics over each group's runs. Every run: summary.csv, results.jsonl.")
     md, body = ["# vislam sweep", "", intro, ""], [f"<p>{html.escape(intro)}</p>"]
-    for metric in present(lines):
+    for metric in metrics:
         figure = f"box_{metric}.png"
         box_plot(out / figure, metric, groups, by)
-        rows = [(_label(k, by), values(g, metric).size, statistics(values(g, metric))) for k, g in groups.items()
-                if values(g, metric).size]
+        runs = {k: values(g, metric) for k, g in groups.items()}
+        rows = [(_label(k, by), v.size, statistics(v)) for k, v in runs.items() if v.size]
         md += [f"## {METRICS[metric]}", "", "| group | runs | mean | median | min | max |", "|---|---|---|---|---|---|"]
         md += [f"| {name} | {n} | " + " | ".join(_f(s[k]) for k in STATS) + " |" for name, n, s in rows]
         md += ["", f"![{METRICS[metric]}]({figure})", ""]
@@ -147,11 +148,10 @@ def write(out: Path, spec, lines: list[dict]) -> None:
                               + "</tr>" for name, n, s in rows)
                     + f"</table><img alt='{html.escape(METRICS[metric])}' src='data:image/png;base64,{data}'>")
     if failed:
-        md += ["## Failed tasks", ""] + [f"- {line['dataset']} {line['backend']} seed {line['seed']} "
-                                         f"{_text(line['params'])}: {line['error']}" for line in failed] + [""]
-        body.append("<h2>Failed tasks</h2><ul>" + "".join(
-            f"<li>{html.escape(line['dataset'])} {html.escape(line['backend'])} seed {line['seed']} "
-            f"{html.escape(_text(line['params']))}: {html.escape(line['error'])}</li>" for line in failed) + "</ul>")
+        why = [f"{line['dataset']} {line['backend']} seed {line['seed']} {_text(line['params'])}: {line['error']}"
+               for line in failed]
+        md += ["## Failed tasks", ""] + [f"- {w}" for w in why] + [""]
+        body.append("<h2>Failed tasks</h2><ul>" + "".join(f"<li>{html.escape(w)}</li>" for w in why) + "</ul>")
     _write_text(out / "report.md", "\n".join(md))
     _write_text(out / "report.html",
         "<!doctype html><html><head><meta charset='utf-8'><title>vislam sweep</title><style>"
