@@ -39,6 +39,9 @@ def _selection(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-frames", type=positive_int, default=None, metavar="N", help="use at most N frames")
     parser.add_argument("--frame-range", type=frame_range, default=None, metavar="START:STOP",
                         help="use frames START to STOP-1 (before --max-frames)")
+    parser.add_argument("--repair-repeated-frames", action="store_true",
+                        help="repair the frames the feature tracker repeated (vislam datasets --check counts them): "
+                             "drop the copied rows and move the lagging tracks' later rows back")
     _truth(parser)
 
 
@@ -152,7 +155,7 @@ def run_config(args):
 def selection(args):
     from vislam.bench.runner import Selection
 
-    return Selection(args.feature_stride, args.max_frames, args.frame_range, args.truth)
+    return Selection(args.feature_stride, args.max_frames, args.frame_range, args.truth, args.repair_repeated_frames)
 
 
 def cmd_datasets(args) -> int:
@@ -172,6 +175,9 @@ def cmd_datasets(args) -> int:
         print(f"{key:30s} {value}")
     check = check_extrinsic(dataset)
     print(f"{'extrinsic check':30s} {check.summary()}")
+    if dataset.repeated_frames:
+        print(f"{'repeated frames':30s} WARNING: the tracker repeated {dataset.repeated_frames} frames and the tracks "
+              "through them lag from then on; --repair-repeated-frames (run, bench, calibrate, consistency) repairs them")
     return 0
 
 

@@ -19,12 +19,22 @@ def _percent(fraction) -> str:
     return "—" if fraction is None else f"{100 * fraction:.1f}%"
 
 
+def _repaired(d: dict) -> str:
+    """Frames the tracker repeated (`vislam.core.datasets.repeats`): "0", "91, repaired (30,729 rows moved
+    back)" or "91, as recorded"."""
+    n = d.get("repeated_frames")
+    if not n:
+        return _f(n)
+    return f"{n}, repaired ({d['rows_moved_back']:,} rows moved back)" if d.get("repeats_repaired") else f"{n}, as recorded"
+
+
 def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:
     """(title, header, rows) of the report's tables."""
     overview, backends, comp, growth = [], [], [], []
     for name, d in summary["datasets"].items():
         overview.append([name, d["release"], _f(d["frames"]), _f(d["landmarks"]), _f(d["observations"]),
-                         _f(d["duration_s"]), d["ground_truth"] or "none", _f(d.get("feature_stride", 1))])
+                         _f(d["duration_s"]), d["ground_truth"] or "none", _f(d.get("feature_stride", 1)),
+                         _repaired(d)])
         for b, m in d["backends"].items():
             backends.append([name, b, _f(m["ate_m"]), _f(m["ate_se3_m"]), _f(m.get("ate_smoothed_m")), _f(m["rpe_m"]),
                              _f(m.get("nees_mean")), _f(m.get("nis_per_dof")), _f(m["runtime_s"]), _f(m["frame_ms"]["median"]), _f(m["frame_ms"]["p95"]),
@@ -38,7 +48,7 @@ def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:
                      _f(c["landmark_median_m"]), _percent(c["landmark_within_3sigma"]), _f(c["common_landmarks"])])
     tabs = [
         ("Datasets", ["dataset", "release", "frames", "landmarks", "observations", "duration [s]", "truth",
-                      "feature stride"], overview),
+                      "feature stride", "repeated frames"], overview),
         ("Backends", ["dataset", "backend", "ATE 4-DoF [m]", "ATE SE(3) [m]", "ATE smoothed [m]", "RPE [m]", "NEES",
                       "NIS/dof", "runtime [s]",
                       "median [ms]", "p95 [ms]", "max [ms]", "real-time ×", "peak RSS [MB]", "landmarks"], backends),

@@ -52,18 +52,21 @@ class RunResult:
 @dataclass(frozen=True)
 class Selection:
     """What of a dataset to use: every ``feature_stride``-th landmark id, at most ``max_frames`` frames of
-    ``frame_range`` (start, stop), and the truth file to score with (``None``: the one beside the file)."""
+    ``frame_range`` (start, stop), the truth file to score with (``None``: the one beside the file), and
+    whether the tracker's repeated frames are repaired (`vislam.core.datasets.repeats`)."""
 
     feature_stride: int = 1
     max_frames: int | None = None
     frame_range: tuple[int, int] | None = None
     truth: Path | None = None
+    repair_repeats: bool = False
 
 
 def load_selected(spec, selection: Selection = Selection(), find_truth: bool = True) -> Dataset:
     """A dataset (file or built-in name) with ``selection`` applied (its truth: `vislam.core.datasets.load`)."""
     return datasets.load(spec, feature_stride=selection.feature_stride, max_frames=selection.max_frames,
-                         frame_range=selection.frame_range, truth=selection.truth, find_truth=find_truth)
+                         frame_range=selection.frame_range, truth=selection.truth, find_truth=find_truth,
+                         repair_repeats=selection.repair_repeats)
 
 
 def peak_rss_mb() -> float:

@@ -6,10 +6,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Callable
 
-from vislam.core.datasets import course2019, course2021, course2025, kitti_vo, synthetic, truth as truth_files
+from vislam.core.datasets import course2019, course2021, course2025, kitti_vo, repeats, synthetic, truth as truth_files
 from vislam.core.datasets.base import Dataset, DatasetError, Observations
 from vislam.core.datasets.sources import DictSource, NpzSource
 
@@ -69,13 +70,16 @@ def check_layout(path: Path) -> str:
 
 def load(spec: str | Path, feature_stride: int = 1, max_frames: int | None = None,
          frame_range: tuple[int, int] | None = None, truth: str | Path | None = None, find_truth: bool = True,
-         seed: int | None = None) -> Dataset:
+         seed: int | None = None, repair_repeats: bool = False) -> Dataset:
     """Load a built-in dataset by name or a file of any supported layout, then select frames/features.
     ``seed`` redraws a generated built-in (`GENERATED`); it means nothing for a file.
 
     Ground truth: the pose file ``truth`` (KITTI or TUM, :mod:`vislam.core.datasets.truth`) if given, else
     ``<stem>_gt_poses.txt`` beside a data file if it exists (and ``find_truth``), else whatever the
     file itself carries.
+
+    ``repair_repeats`` repairs the tracker's repeated frames (`vislam.core.datasets.repeats`);
+    ``Dataset.repair`` then says what changed.
     """
     spec_str = str(spec)
     if seed is not None:
@@ -93,6 +97,9 @@ def load(spec: str | Path, feature_stride: int = 1, max_frames: int | None = Non
             source.close()
         if truth is None and find_truth:
             truth = truth_files.beside(path)
+    if repair_repeats:
+        observations, repair = repeats.repair(dataset.observations)
+        dataset = dataclasses.replace(dataset, observations=observations, repair=repair)
     if truth is not None:
         dataset = truth_files.attach(dataset, Path(truth))
     if feature_stride != 1 or max_frames is not None or frame_range is not None:

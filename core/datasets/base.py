@@ -44,11 +44,33 @@ class Observations:
     def frames_of_rows(self) -> np.ndarray:
         return np.repeat(np.arange(self.frame_ptr.size - 1), np.diff(self.frame_ptr))
 
+    def repeated_frames(self) -> np.ndarray:
+        """(T,) bool: frame ``k`` shares landmarks with frame ``k - 1`` and every shared row is identical
+        (a frame the feature tracker repeated, `vislam.core.datasets.repeats`)."""
+        T = self.frame_ptr.size - 1
+        out = np.zeros(T, dtype=bool)
+        for k in range(1, T):
+            ids_a, z_a = self.frame(k - 1)
+            ids_b, z_b = self.frame(k)
+            _, ia, ib = np.intersect1d(ids_a, ids_b, assume_unique=True, return_indices=True)
+            out[k] = ia.size > 0 and bool(np.all(z_a[ia] == z_b[ib]))
+        return out
+
     def last_sightings(self, num_landmarks: int) -> np.ndarray:
         """By landmark id (num_landmarks,): the last frame with a row of it, -1 if none."""
         last = np.full(max(int(num_landmarks), int(self.landmark_ids.max(initial=-1)) + 1), -1, dtype=np.int64)
         np.maximum.at(last, self.landmark_ids, self.frames_of_rows())
         return last
+
+
+@dataclass(frozen=True)
+class Repair:
+    """What `vislam.core.datasets.repeats.repair` changed at load: frames found repeated, copied rows
+    dropped, later rows of lagging tracks moved back."""
+
+    repeated_frames: int = 0
+    dropped_copies: int = 0
+    moved_rows: int = 0
 
 
 @dataclass(frozen=True)
@@ -78,6 +100,7 @@ class Dataset:
     gt_source: str | None = None
     start_world_T_imu: np.ndarray | None = None
     feature_stride: int = 1  # only landmark ids divisible by it are kept (`select`)
+    repair: Repair | None = None  # what the repair of repeated frames changed at load (None: not repaired)
 
     @property
     def num_frames(self) -> int:
@@ -117,8 +140,16 @@ class Dataset:
             "median_dt_s": float(np.median(np.diff(self.timestamps))) if self.num_frames > 1 else 0.0,
             "observations_per_frame_median": float(np.median(per_frame)) if per_frame.size else 0.0,
             "nonpositive_disparity": int(np.count_nonzero(disparity <= 0)),
+            "repeated_frames": self.repeated_frames,
+            "repeats_repaired": self.repair is not None,
+            "rows_moved_back": 0 if self.repair is None else self.repair.moved_rows,
             "ground_truth": self.truth,
         }
+
+    @property
+    def repeated_frames(self) -> int:
+        """Frames the feature tracker repeated (`vislam.core.datasets.repeats`), counted before any repair."""
+        return self.repair.repeated_frames if self.repair is not None else int(self.observations.repeated_frames().sum())
 
     def select(self, feature_stride: int = 1, max_frames: int | None = None, frame_range: tuple[int, int] | None = None) -> "Dataset":
         """Keep every ``feature_stride``-th landmark id and a contiguous frame range."""
