@@ -63,10 +63,15 @@ class Selection:
 
 
 def load_selected(spec, selection: Selection = Selection(), find_truth: bool = True) -> Dataset:
-    """A dataset (file or built-in name) with ``selection`` applied (its truth: `vislam.core.datasets.load`)."""
-    return datasets.load(spec, feature_stride=selection.feature_stride, max_frames=selection.max_frames,
-                         frame_range=selection.frame_range, truth=selection.truth, find_truth=find_truth,
-                         repair_repeats=selection.repair_repeats)
+    """A dataset (file or built-in name) with ``selection`` applied (its truth: `vislam.core.datasets.load`);
+    a warning when it has repeated frames left as recorded."""
+    dataset = datasets.load(spec, feature_stride=selection.feature_stride, max_frames=selection.max_frames,
+                            frame_range=selection.frame_range, truth=selection.truth, find_truth=find_truth,
+                            repair_repeats=selection.repair_repeats)
+    if dataset.repair is None and dataset.repeated_frames:
+        log.warning("%s: the feature tracker repeated %d frames and the tracks through them lag (used as recorded; "
+                    "--repair-repeated-frames repairs them)", dataset.name, dataset.repeated_frames)
+    return dataset
 
 
 def peak_rss_mb() -> float:

@@ -129,7 +129,7 @@ def test_repair_makes_the_course_drives_agree_with_their_kitti_poses(stem, repea
     assert abs(forward_drift(repaired)) < 0.01
 
 
-def test_the_command_line_counts_repeats_and_repairs_them_on_request(tmp_path, capsys):
+def test_the_command_line_counts_repeats_and_repairs_them_on_request(tmp_path, capsys, caplog):
     from vislam.bench.cli import main
     from vislam.bench.runner import Selection, load_selected
     from vislam.core.datasets import synthetic
@@ -149,6 +149,7 @@ def test_the_command_line_counts_repeats_and_repairs_them_on_request(tmp_path, c
     out = capsys.readouterr().out
     assert "repeated_frames                2" in out and "WARNING: the tracker repeated 2 frames" in out
     assert load_selected(path).repair is None
+    assert "repeated 2 frames" in caplog.text  # runs warn about repeats used as recorded
     repaired = load_selected(path, Selection(repair_repeats=True))
     assert repaired.repair.repeated_frames == 2 and repaired.repeated_frames == 2
     assert not repaired.observations.repeated_frames().any()
