@@ -3,7 +3,8 @@
 A SPEC (TOML) names ``datasets`` (files or built-ins), ``backends`` (those of `runner.BACKENDS`, and
 ``consistency``: the EKF-vs-iSAM2 check of `vislam.bench.consistency.check`), ``seeds`` (redraws of a
 generated built-in; a file has its one run) and a ``[grid]`` of config keys (``"section.key" = [values]``);
-optionally a base ``config`` TOML and ``preset``, and ``max_frames`` / ``feature_stride``. Relative
+optionally a base ``config`` TOML and ``preset``, ``max_frames`` / ``feature_stride`` and
+``repair_repeats`` (`vislam.core.datasets.repeats`, for every data file). Relative
 paths are relative to the SPEC's folder. The sweep is the product.
 
 A task is plain data (the dataset spec, the resolved config as a dict, the seed) with a key that hashes
@@ -36,7 +37,8 @@ from vislam.core import datasets
 from vislam.core.errors import ConfigError, VislamError
 
 RESULTS = "results.jsonl"
-SPEC_KEYS = ("datasets", "backends", "seeds", "grid", "config", "preset", "max_frames", "feature_stride")
+SPEC_KEYS = ("datasets", "backends", "seeds", "grid", "config", "preset", "max_frames", "feature_stride",
+             "repair_repeats")
 CHECK = "consistency"  # the EKF-vs-iSAM2 check, a backend of its own in a sweep
 # The config sections (or single keys) each backend reads: a grid key it does not read does not multiply its tasks.
 READS = {"deadreckon": {"noise.process_noise", "noise.prior_sigma", "noise.velocity_bias"}, "ekf": {"noise", "ekf"},
@@ -68,6 +70,7 @@ class Spec:
     config: config_mod.RunConfig = field(default_factory=config_mod.RunConfig)  # the base, before the grid
     max_frames: int | None = None
     feature_stride: int = 1
+    repair_repeats: bool = False
 
 
 def _list(values: dict, key: str, kind, default=None) -> list:
@@ -161,7 +164,10 @@ def load_spec(path: Path) -> Spec:
     for key, v in (("feature_stride", stride), ("max_frames", frames)):
         if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < 1):
             raise ConfigError(f"sweep spec: '{key}' must be a whole number >= 1")
-    return Spec(tuple(names), tuple(paths), tuple(chosen), tuple(seeds), grid, base, frames, stride)
+    repair = values.get("repair_repeats", False)
+    if not isinstance(repair, bool):
+        raise ConfigError("sweep spec: 'repair_repeats' must be true or false")
+    return Spec(tuple(names), tuple(paths), tuple(chosen), tuple(seeds), grid, base, frames, stride, repair)
 
 
 LABELS = ("dataset", "backend", "seed", "params")  # what a result line is reported under
@@ -188,7 +194,7 @@ def version() -> str:
 def task_key(task: dict) -> str:
     """A hash of what a task's result depends on: the data (path and `stamp`), backend, seed, config,
     selection and the vislam version (a code change within a version is not seen: use a new DIR)."""
-    plain = {k: task[k] for k in ("path", "backend", "seed", "config", "max_frames", "feature_stride")}
+    plain = {k: task[k] for k in ("path", "backend", "seed", "config", "max_frames", "feature_stride", "repair_repeats")}
     plain.update(stamp=stamp(task["path"]), version=version())
     return hashlib.sha256(json.dumps(plain, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -203,7 +209,8 @@ def tasks(spec: Spec) -> list[dict]:
             point = {k: v for k, v in point.items() if reads(backend, k)}
             cfg = json.loads(json.dumps(config_mod.as_dict(configure(spec.config, point))))
             task = {"dataset": name, "path": path, "backend": backend, "seed": seed, "params": point, "config": cfg,
-                    "max_frames": spec.max_frames, "feature_stride": spec.feature_stride}
+                    "max_frames": spec.max_frames, "feature_stride": spec.feature_stride,
+                    "repair_repeats": spec.repair_repeats}
             task["key"] = task_key(task)
             out.setdefault(task["key"], task)
     return list(out.values())
@@ -238,7 +245,7 @@ def run_task(task: dict) -> dict:
     t0 = time.perf_counter()
     try:
         dataset = datasets.load(task["path"], feature_stride=task["feature_stride"], max_frames=task["max_frames"],
-                                seed=task["seed"])
+                                seed=task["seed"], repair_repeats=task["repair_repeats"])
         line["metrics"] = _metrics(dataset, task["backend"], config_mod.from_dict(task["config"]))
         line["status"] = "ok"
     except (VislamError, ArithmeticError, RuntimeError, ValueError, MemoryError) as exc:

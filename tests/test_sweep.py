@@ -67,6 +67,7 @@ def metrics_by_key(out: Path) -> dict[str, dict]:
     ('datasets = ["synthetic"]\nbackends = ["ekf"]\n[grid]\n"noise.pixel_sigma" = [1, 1.0]\n', "'noise.pixel_sigma' lists a value twice"),
     ('datasets = ["synthetic"]\nbackends = ["ekf"]\n[grid]\npixel_sigma = [1.0]\n', "must be section.key"),
     ('datasets = "synthetic"\n', "'datasets' must be a non-empty list"),
+    ('datasets = ["synthetic"]\nbackends = ["ekf"]\nrepair_repeats = 1\n', "'repair_repeats' must be true or false"),
     ('datasets = [\n', "not valid TOML"),
 ])
 def test_a_bad_spec_is_one_line_exit_2_and_nothing_runs(tmp_path, capsys, text, message):
@@ -143,6 +144,18 @@ def test_a_rewritten_data_file_gives_new_keys(tmp_path):
     os.utime(tmp_path / "d.npz", ns=(0, 10**9))
     (after,) = sweep.tasks(sweep.load_spec(spec))
     assert before["key"] != after["key"]
+
+
+def test_repairing_repeated_frames_is_part_of_a_tasks_key_and_reaches_the_loader(tmp_path, monkeypatch):
+    assert main(["synth", str(tmp_path / "d.npz"), "--size", "small", "--frames", "10"]) == 0
+    plain = write_spec(tmp_path, 'datasets = ["d.npz"]\nbackends = ["deadreckon"]\n')
+    (recorded,) = sweep.tasks(sweep.load_spec(plain))
+    (repaired,) = sweep.tasks(sweep.load_spec(write_spec(tmp_path, plain.read_text() + "repair_repeats = true\n")))
+    assert not recorded["repair_repeats"] and repaired["repair_repeats"] and recorded["key"] != repaired["key"]
+    seen = []
+    load = sweep.datasets.load
+    monkeypatch.setattr(sweep.datasets, "load", lambda *a, **kw: seen.append(kw["repair_repeats"]) or load(*a, **kw))
+    assert sweep.run_task(repaired)["status"] == "ok" and seen == [True]
 
 
 def test_results_reused_by_a_new_spec_are_reported_under_its_labels(tmp_path):
