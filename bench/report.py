@@ -89,7 +89,8 @@ NOTES = [
 def robust_note(config: dict) -> str:
     """Where the EKF's and iSAM2's treatments of outliers differ in this bench, and why."""
     ekf, sm, noise = config.get("ekf", {}), config.get("isam2", {}), config.get("noise", {})
-    p, k = ekf.get("chi2_probability"), sm.get("huber_k")
+    p, k = ekf.get("chi2_probability"), sm.get("robust_k")
+    kernel = {"huber": "Huber", "geman-mcclure": "Geman-McClure"}.get(sm.get("robust_kernel", "huber"), sm.get("robust_kernel"))
     gate, floor = sm.get("reprojection_probability"), sm.get("reprojection_floor_px")
     return (
         "Both backends see the same landmarks (one variable per id) and use the same noise model and "
@@ -97,7 +98,7 @@ def robust_note(config: dict) -> str:
         "They differ in outlier handling, because a filter cannot revisit an observation: the EKF rejects an "
         + (f"observation whose 4-dof innovation d² exceeds the χ²(4) {p} quantile, " if p is not None else "no observation by its innovation, ")
         + "while iSAM2 "
-        + (f"downweights with a Huber kernel (k = {k} on the whitened residual) " if k is not None else "uses no robust kernel ")
+        + (f"downweights with a {kernel} kernel (k = {k} on the whitened residual) " if k is not None else "uses no robust kernel ")
         + (f"and rejects an observation of a known landmark only if its predicted reprojection fails the χ²(4) {gate} "
            f"test and is off by more than {floor} px." if gate is not None else "and rejects nothing by reprojection.")
         + " The d² and map comparison below therefore also reflect these differences on data with outliers."

@@ -9,19 +9,26 @@ import gtsam
 from vislam.core import chi2
 
 
+ROBUST_KERNELS = ("huber", "geman-mcclure")
+
+
 @dataclass(frozen=True)
 class ISAM2Config:
     """iSAM2 and graph settings.
 
-    ``huber_k`` is the Huber threshold on the whitened 3-D stereo residual norm (block reweighting);
-    2.8 = sqrt of the 95% chi-square quantile with 3 dof. ``None`` turns the robust kernel off (for the
+    ``robust_kernel`` weighs each stereo factor by its whitened 3-D residual norm ``r`` with threshold
+    ``robust_k`` (block reweighting): ``"huber"`` (weight ``min(1, k / r)``) or ``"geman-mcclure"``
+    (``k^2 / (k^2 + r^2)`` squared: redescending, so a gross outlier loses its pull instead of keeping
+    a constant one; Geman & McClure 1987, as in GTSAM's ``mEstimator.GemanMcClure``). 2.8 = sqrt of
+    the 95% chi-square quantile with 3 dof. ``robust_k = None`` turns the kernel off (for the
     consistency comparison with the EKF, whose outlier gate is a chi-square test instead).
     """
 
     relinearize_threshold: float = 0.1
     relinearize_skip: int = 10
     factorization: str = "CHOLESKY"  # or "QR"
-    huber_k: float | None = 2.8
+    robust_kernel: str = "huber"  # or "geman-mcclure"
+    robust_k: float | None = 2.8
     # Predicted-reprojection check for an existing landmark: squared Mahalanobis distance of
     # z - z_hat with S = H_m P_m H_m^T + H_x W H_x^T + s^2 I (P_m: its triangulation covariance,
     # W: this step's process noise), against the chi-square(4) quantile of this probability (the EKF's
@@ -29,7 +36,7 @@ class ISAM2Config:
     reprojection_probability: float | None = 0.999
     # ... but never reject an observation that reprojects within this many pixels (every coordinate):
     # the chi-square test alone rejects a third of the real observations of 03.npz, whose errors
-    # exceed the 1 px model; the Huber kernel handles those, the gate is for gross errors.
+    # exceed the 1 px model; the robust kernel handles those, the gate is for gross errors.
     reprojection_floor_px: float = 10.0
     min_depth: float = 0.1  # m; an existing landmark must be this far in front of the predicted camera
     fixed_lag: int | None = None  # frames kept in the smoother; None = keep everything (full smoothing)
@@ -59,7 +66,9 @@ class ISAM2Config:
             raise ValueError(f"online_covariance_every must be a whole number >= 1 or None, got {every!r}")
         if self.fixed_lag is not None and not (isinstance(self.fixed_lag, int) and self.fixed_lag >= 2):
             raise ValueError(f"fixed_lag must be at least 2 frames (or None), got {self.fixed_lag!r}")
-        for name in ("huber_k", "relinearize_landmark_m"):
+        if self.robust_kernel not in ROBUST_KERNELS:
+            raise ValueError(f"robust_kernel must be one of {', '.join(ROBUST_KERNELS)}, got {self.robust_kernel!r}")
+        for name in ("robust_k", "relinearize_landmark_m"):
             positive_or_none(name)
         if self.reprojection_probability is not None:
             chi2.quantile(self.reprojection_probability, 4)  # validates the range

@@ -89,13 +89,17 @@ def calibration(camera: StereoCamera) -> gtsam.Cal3_S2Stereo:
     return gtsam.Cal3_S2Stereo(camera.fsu, camera.fsv, 0.0, camera.cu, camera.cv, camera.baseline)
 
 
-def stereo_noise(pixel_sigma: float, huber_k: float | None) -> gtsam.noiseModel.Base:
-    """Sigmas ``(s, s, s/sqrt(2))`` on ``(uL, uR, v)``; Huber on the whitened residual when ``huber_k``."""
+_KERNELS = {"huber": gtsam.noiseModel.mEstimator.Huber, "geman-mcclure": gtsam.noiseModel.mEstimator.GemanMcClure}
+
+
+def stereo_noise(pixel_sigma: float, robust_k: float | None, kernel: str = "huber") -> gtsam.noiseModel.Base:
+    """Sigmas ``(s, s, s/sqrt(2))`` on ``(uL, uR, v)``; the robust ``kernel`` (`ISAM2Config.robust_kernel`)
+    with threshold ``robust_k`` on the whitened residual, unless ``robust_k`` is None."""
     s = float(pixel_sigma)
     base = gtsam.noiseModel.Diagonal.Sigmas(np.array([s, s, s / np.sqrt(2.0)]))
-    if huber_k is None:
+    if robust_k is None:
         return base
-    return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(float(huber_k)), base)
+    return gtsam.noiseModel.Robust.Create(_KERNELS[kernel].Create(float(robust_k)), base)
 
 
 def stereo_point(z: np.ndarray) -> gtsam.StereoPoint2:
@@ -116,10 +120,10 @@ def between_factor(k: int, u: np.ndarray, tau: float, noise: NoiseModel) -> gtsa
 class StereoFactory:
     """Builds ``GenericStereoFactor3D`` for one camera with one shared noise model."""
 
-    def __init__(self, camera: StereoCamera, pixel_sigma: float, huber_k: float | None):
+    def __init__(self, camera: StereoCamera, pixel_sigma: float, robust_k: float | None, kernel: str = "huber"):
         self.K = calibration(camera)
         self.body_P_sensor = pose3(camera.imu_T_cam)
-        self.model = stereo_noise(pixel_sigma, huber_k)
+        self.model = stereo_noise(pixel_sigma, robust_k, kernel)
 
     def __call__(self, k: int, landmark_id: int, z: np.ndarray) -> gtsam.GenericStereoFactor3D:
         return gtsam.GenericStereoFactor3D(stereo_point(z), self.model, X(k), L(landmark_id), self.K, self.body_P_sensor)

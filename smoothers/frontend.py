@@ -63,7 +63,7 @@ class GraphFrontEnd:
     def __init__(self, camera: StereoCamera, world_T_imu0: np.ndarray, noise: NoiseModel, config: ISAM2Config):
         self.camera, self.noise, self.config = camera, noise, config
         self.world_T_imu0 = np.asarray(world_T_imu0, dtype=float).copy()
-        self.stereo = factors.StereoFactory(camera, noise.pixel_sigma, config.huber_k)
+        self.stereo = factors.StereoFactory(camera, noise.pixel_sigma, config.robust_k, config.robust_kernel)
         p = config.reprojection_probability
         self._reprojection_gate = None if p is None else chi2.quantile(p, 4)
         self._initialisation = DelayedInitialisation(camera, noise.init_max_depth)

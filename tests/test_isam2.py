@@ -80,7 +80,7 @@ def test_between_covariance_is_the_ekf_process_noise():
 def test_stereo_factor_uses_the_ekf_measurement_model(tiny_drive):
     """Zero residual at the truth (extrinsic, calibration, pixel order) and sigmas (s, s, s/sqrt 2)."""
     d = tiny_drive
-    factory = factors.StereoFactory(d.camera, 2.0, huber_k=None)
+    factory = factors.StereoFactory(d.camera, 2.0, robust_k=None)
     np.testing.assert_allclose(factory.model.sigmas(), [2.0, 2.0, 2.0 / np.sqrt(2.0)])
     values = gtsam.Values()
     values.insert(factors.X(5), factors.pose3(d.gt_world_T_imu[5]))
@@ -92,9 +92,33 @@ def test_stereo_factor_uses_the_ekf_measurement_model(tiny_drive):
         np.testing.assert_allclose(factory(5, lid, z).unwhitenedError(values), 0.0, atol=1e-5)
         z_off = z + np.array([1.0, 0.0, 0.0, 0.0])
         np.testing.assert_allclose(factory(5, lid, z_off).unwhitenedError(values), [-1.0, 0.0, 0.0], atol=1e-5)
-    robust = factors.StereoFactory(d.camera, 1.0, huber_k=2.8).model
+    robust = factors.StereoFactory(d.camera, 1.0, robust_k=2.8).model
     assert isinstance(robust, gtsam.noiseModel.Robust)
     assert not isinstance(factory.model, gtsam.noiseModel.Robust)
+
+
+@pytest.mark.parametrize("kernel", ["huber", "geman-mcclure"])
+def test_the_robust_kernel_weighs_a_stereo_factor_by_its_whitened_residual(tiny_drive, kernel):
+    """The factor's error for a pixel offset of ``r`` sigmas along uL, against the kernel's loss in
+    closed form (Huber: r^2/2 up to k, then k r - k^2/2; Geman-McClure: k^2 r^2 / (2 (k^2 + r^2)),
+    which tends to k^2/2: a gross outlier's pull vanishes)."""
+    d, k = tiny_drive, 2.8
+    sm = ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(pixel_sigma=1.0),
+                       ISAM2Config(robust_kernel=kernel, robust_k=k))
+    values = gtsam.Values()
+    values.insert(factors.X(5), factors.pose3(d.gt_world_T_imu[5]))
+    lid = int(d.observations.frame(5)[0][0])
+    values.insert(factors.L(lid), d.gt_landmarks[lid])
+    z = d.camera.project(d.gt_world_T_imu[5], d.gt_landmarks[lid])
+    for r in (1.0, 2.0, 5.0, 50.0):
+        error = sm.stereo(5, lid, z + np.array([r, 0.0, 0.0, 0.0])).error(values)
+        if kernel == "huber":
+            expected = 0.5 * r**2 if r <= k else k * r - 0.5 * k**2
+        else:
+            expected = k**2 * r**2 / (2 * (k**2 + r**2))
+        assert error == pytest.approx(expected, rel=1e-4), r
+    with pytest.raises(ValueError, match="robust_kernel"):
+        ISAM2Config(robust_kernel="cauchy")
 
 
 # --- exactness ---------------------------------------------------------------------------------

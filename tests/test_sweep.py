@@ -116,7 +116,7 @@ def test_grid_keys_may_be_tables_or_dotted_and_the_check_does_not_vary_what_it_s
         assert [t["key"] for t in sweep.tasks(sweep.load_spec(write_spec(tmp_path, text)))] == \
             [t["key"] for t in sweep.tasks(quoted)]
     spec = sweep.load_spec(write_spec(tmp_path, 'datasets = ["synthetic-small"]\nbackends = ["consistency"]\n'
-                                      '[grid]\n"isam2.huber_k" = [1.0, 5.0]\n"ekf.linearisation" = ["standard", "fej"]\n'))
+                                      '[grid]\n"isam2.robust_k" = [1.0, 5.0]\n"ekf.linearisation" = ["standard", "fej"]\n'))
     shared = sweep.tasks(sweep.load_spec(write_spec(tmp_path, 'datasets = ["synthetic-small"]\nbackends = ["consistency"]\n'
                                                     '[grid]\n"ekf.chi2_probability" = [0.99, 0.999]\n')))
     assert len(shared) == 2  # the gate both backends share in the check is the EKF's
@@ -128,13 +128,14 @@ def test_the_checks_matched_configuration_sets_the_keys_it_claims():
     from vislam.bench import config, consistency
 
     base = config.resolve()
-    changed = {"ekf.mode": "mapping", "isam2.huber_k": 9.0, "isam2.reprojection_probability": 0.5,
+    changed = {"ekf.mode": "mapping", "isam2.robust_k": 9.0, "isam2.robust_kernel": "geman-mcclure",
+               "isam2.reprojection_probability": 0.5,
                "isam2.reprojection_floor_px": 3.0, "isam2.relinearize_skip": 7, "isam2.relinearize_threshold": 0.7,
                "isam2.online_covariance_every": 3}
     assert set(changed) == set(consistency.MATCHED_KEYS)
     for key, value in changed.items():
         assert consistency.matched(sweep.configure(base, {key: value}), 100) == consistency.matched(base, 100), key
-    assert consistency.matched(sweep.configure(base, {"isam2.huber_k": 9.0}), 100) != sweep.configure(base, {"isam2.huber_k": 9.0})
+    assert consistency.matched(sweep.configure(base, {"isam2.robust_k": 9.0}), 100) != sweep.configure(base, {"isam2.robust_k": 9.0})
 
 
 def test_a_rewritten_data_file_gives_new_keys(tmp_path):
