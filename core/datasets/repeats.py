@@ -10,14 +10,14 @@ Measured against the KITTI poses of 0027.npz (91 repeated frames, 46% of its row
 tracks): as recorded, the stereo motion between frames is zero across each repeat and normal after
 it, so vision alone turns 0.87 times the true angle and travels 0.90 times the true distance, and a
 landmark triangulated with the true poses drifts forward 3.8% of the camera's motion by its tenth
-sighting. After `repair`, the stereo rotation matches (slope 1.00) and the drift is gone (0.2%).
+sighting. After `repair`, the stereo rotation matches (slope 1.00) and the drift is gone (0.3%).
 0020, 0022 and 03 repeat 6–14% of their frames in the same way.
 
 `Observations.repeated_frames` finds the repeats; `repair` drops each repeated row (the copy) and moves
 every later row of a lagging track back by its lag. A drive without repeats (the generator's, KITTI's)
 comes back unchanged. Not the default (``datasets.load(..., repair_repeats=True)``,
-``--repair-repeated-frames``): on the course drives it makes vision agree with the truth, but the fused
-estimates with the noise `vislam calibrate` fits are not better yet (README, "Repeated frames").
+``--repair-repeated-frames``): on the course drives it makes vision agree with the truth, but with the
+noise `vislam calibrate` then fits, 0020's estimates get worse (README, "Repeated frames").
 """
 
 from __future__ import annotations
