@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, replace
 
@@ -146,9 +147,10 @@ class Dataset:
             "ground_truth": self.truth,
         }
 
-    @property
+    @functools.cached_property
     def repeated_frames(self) -> int:
-        """Frames the feature tracker repeated (`vislam.core.datasets.repeats`), counted before any repair."""
+        """Frames the feature tracker repeated (`vislam.core.datasets.repeats`), counted before any repair
+        (once per dataset: every run summary asks)."""
         return self.repair.repeated_frames if self.repair is not None else int(self.observations.repeated_frames().sum())
 
     def select(self, feature_stride: int = 1, max_frames: int | None = None, frame_range: tuple[int, int] | None = None) -> "Dataset":
