@@ -9,7 +9,8 @@ import gtsam
 from vislam.core import chi2
 
 
-ROBUST_KERNELS = ("huber", "geman-mcclure")
+# `ISAM2Config.robust_kernel` -> the GTSAM M-estimator
+ROBUST_KERNELS = {"huber": gtsam.noiseModel.mEstimator.Huber, "geman-mcclure": gtsam.noiseModel.mEstimator.GemanMcClure}
 
 
 @dataclass(frozen=True)

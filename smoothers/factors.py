@@ -25,6 +25,7 @@ import numpy as np
 from vislam.core import se3
 from vislam.core.camera import StereoCamera
 from vislam.core.estimation import NoiseModel, motion_increment
+from vislam.smoothers.config import ROBUST_KERNELS
 
 _POSE_CHR, _LANDMARK_CHR = "x", "l"
 _MIN_TAU = 1e-6  # s; a zero time step would make W singular
@@ -89,9 +90,6 @@ def calibration(camera: StereoCamera) -> gtsam.Cal3_S2Stereo:
     return gtsam.Cal3_S2Stereo(camera.fsu, camera.fsv, 0.0, camera.cu, camera.cv, camera.baseline)
 
 
-_KERNELS = {"huber": gtsam.noiseModel.mEstimator.Huber, "geman-mcclure": gtsam.noiseModel.mEstimator.GemanMcClure}
-
-
 def stereo_noise(pixel_sigma: float, robust_k: float | None, kernel: str = "huber") -> gtsam.noiseModel.Base:
     """Sigmas ``(s, s, s/sqrt(2))`` on ``(uL, uR, v)``; the robust ``kernel`` (`ISAM2Config.robust_kernel`)
     with threshold ``robust_k`` on the whitened residual, unless ``robust_k`` is None."""
@@ -99,7 +97,7 @@ def stereo_noise(pixel_sigma: float, robust_k: float | None, kernel: str = "hube
     base = gtsam.noiseModel.Diagonal.Sigmas(np.array([s, s, s / np.sqrt(2.0)]))
     if robust_k is None:
         return base
-    return gtsam.noiseModel.Robust.Create(_KERNELS[kernel].Create(float(robust_k)), base)
+    return gtsam.noiseModel.Robust.Create(ROBUST_KERNELS[kernel].Create(float(robust_k)), base)
 
 
 def stereo_point(z: np.ndarray) -> gtsam.StereoPoint2:
