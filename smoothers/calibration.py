@@ -178,9 +178,15 @@ def _graph(w: _Window, noise: NoiseModel, huber_k: float) -> tuple[gtsam.Nonline
 
 
 def _leverages(gfg: gtsam.GaussianFactorGraph, rows: int) -> tuple[np.ndarray, np.ndarray]:
-    """Whitened residuals ``r`` (rows,) and leverages ``h`` (rows,) of a linearised graph:
+    """Whitened residuals ``r`` (rows,) and leverages ``h`` (rows,) of a linearised window graph:
     ``h_i = a_i^T (A^T A)^-1 a_i`` from the sparse Jacobian (``sparseJacobian_``: 1-based
-    ``(i, j, value)`` triplets, the right-hand side ``b = -r`` in column ``ncols + 1``)."""
+    ``(i, j, value)`` triplets in key order, the right-hand side ``b = -r`` in column ``ncols + 1``).
+
+    Only the blocks of ``(A^T A)^-1`` that share a row are needed, and they come from the Schur
+    complement on the landmarks (Triggs et al., *Bundle Adjustment: A Modern Synthesis*, 2000, 6.1):
+    with ``A^T A = [[U, W], [W^T, V]]`` (poses, landmarks; ``V`` block-diagonal 3x3),
+    ``S = U - W V^-1 W^T``, ``C_pp = S^-1``, ``C_pl = -C_pp W V^-1`` and the 3x3 blocks
+    ``C_ll = V^-1 + V^-1 W^T C_pp W V^-1``. The cost is linear in the landmarks."""
     i, j, v = gfg.sparseJacobian_()
     i, j = i.astype(np.int64) - 1, j.astype(np.int64) - 1
     ncols = int(j.max())  # the b column is the last one
@@ -188,18 +194,51 @@ def _leverages(gfg: gtsam.GaussianFactorGraph, rows: int) -> tuple[np.ndarray, n
     r = np.zeros(rows)
     r[i[is_b]] = -v[is_b]
     i, j, v = i[~is_b], j[~is_b], v[~is_b]
-    order = np.argsort(i, kind="stable")
-    i, j, v = i[order], j[order], v[order]
-    counts = np.bincount(i, minlength=rows)
-    width = int(counts.max())
-    slot = np.arange(i.size) - np.repeat(np.cumsum(counts) - counts, counts)
-    C = np.zeros((rows, width), dtype=np.int64)
-    V = np.zeros((rows, width))
-    C[i, slot], V[i, slot] = j, v
-    pairs = C[:, :, None] * ncols + C[:, None, :]
-    H = np.bincount(pairs.ravel(), weights=(V[:, :, None] * V[:, None, :]).ravel(), minlength=ncols * ncols)
-    cov = np.linalg.inv(H.reshape(ncols, ncols))
-    h = np.einsum("rp,rq,rpq->r", V, V, cov[C[:, :, None], C[:, None, :]])
+    # columns in GTSAM's key order: landmark keys (3 columns) -> landmark block, pose keys (6) -> pose column
+    keys = sorted(gfg.keys())
+    is_landmark = np.array([factors.key_kind(key)[0] == "l" for key in keys])
+    dims = np.where(is_landmark, 3, 6)
+    start = np.concatenate([[0], np.cumsum(dims)[:-1]])
+    col_key = np.repeat(np.arange(len(keys)), dims)
+    col_in_key = np.arange(ncols) - start[col_key]
+    landmark_of_key = np.cumsum(is_landmark) - 1
+    pose_col = np.full(ncols, -1)
+    pose_col[~is_landmark[col_key]] = np.arange(int(np.sum(~is_landmark[col_key])))
+    nl, npc = int(is_landmark.sum()), int(np.sum(~is_landmark) * 6)
+    on_landmark = is_landmark[col_key[j]]
+    # per row: its landmark part a_l (3,) and landmark (-1: none), its pose part in padded (cols, values)
+    a_l = np.zeros((rows, 3))
+    row_landmark = np.full(rows, -1)
+    a_l[i[on_landmark], col_in_key[j[on_landmark]]] = v[on_landmark]
+    row_landmark[i[on_landmark]] = landmark_of_key[col_key[j[on_landmark]]]
+    ip, jp, vp = i[~on_landmark], pose_col[j[~on_landmark]], v[~on_landmark]
+    order = np.argsort(ip, kind="stable")
+    ip, jp, vp = ip[order], jp[order], vp[order]
+    counts = np.bincount(ip, minlength=rows)
+    slot = np.arange(ip.size) - np.repeat(np.cumsum(counts) - counts, counts)
+    C = np.zeros((rows, int(counts.max())), dtype=np.int64)
+    P = np.zeros((rows, int(counts.max())))
+    C[ip, slot], P[ip, slot] = jp, vp
+    # U (npc, npc), V (nl, 3, 3), W (npc, nl, 3)
+    pairs = C[:, :, None] * npc + C[:, None, :]
+    U = np.bincount(pairs.ravel(), weights=(P[:, :, None] * P[:, None, :]).ravel(),
+                    minlength=npc * npc).reshape(npc, npc)
+    seen = row_landmark >= 0
+    V = np.zeros((nl, 3, 3))
+    np.add.at(V, row_landmark[seen], a_l[seen, :, None] * a_l[seen, None, :])
+    W = np.zeros((npc, nl, 3))
+    rs = np.flatnonzero(seen)
+    np.add.at(W, (C[rs].ravel(), np.repeat(row_landmark[rs], C.shape[1])),
+              (P[rs, :, None] * a_l[rs, None, :]).reshape(-1, 3))
+    V_inv = np.linalg.inv(V)
+    WV = np.einsum("pla,lab->plb", W, V_inv)  # W V^-1
+    C_pp = np.linalg.inv(U - WV.reshape(npc, -1) @ W.reshape(npc, -1).T)
+    C_pl = -(C_pp @ WV.reshape(npc, -1)).reshape(npc, nl, 3)
+    C_ll = V_inv - np.einsum("pla,plb->lab", WV, C_pl)
+    h = np.einsum("rp,rq,rpq->r", P, P, C_pp[C[:, :, None], C[:, None, :]])
+    lm = np.maximum(row_landmark, 0)
+    cross = np.einsum("rp,rpa,ra->r", P, C_pl[C, lm[:, None]], a_l)
+    h += seen * (2.0 * cross + np.einsum("ra,rab,rb->r", a_l, C_ll[lm], a_l))
     return r, h
 
 
