@@ -8,12 +8,12 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from vislam.bench.config import toml_value
+from vislam.bench.config import RunConfig, toml_value
 from vislam.core.errors import ConfigError
 from vislam.bench.files import staged_file
 from vislam.core.datasets import Dataset
 from vislam.core.estimation import NoiseModel
-from vislam.smoothers.calibration import COMPONENTS, Calibration, CalibrationConfig, calibrate
+from vislam.smoothers.calibration import COMPONENTS, GAUSSIAN_TAIL, TAIL, Calibration, CalibrationConfig, calibrate
 
 
 def settings(window: int | None = None, velocity_bias: bool = True) -> CalibrationConfig:
@@ -49,8 +49,14 @@ def describe(result: Calibration) -> str:
         lines.append(f"velocity_bias = {toml_value(tuple(float(f'{v:.4g}') for v in n.velocity_bias))}  # [v; w], m/s and rad/s")
     state = "converged" if result.converged else "did NOT converge"
     lines.append(f"{state} after {result.iterations} iteration(s); {result.windows} windows "
-                 f"({result.windows_failed} failed), {result.observations} stereo observations, "
-                 f"{100 * result.outlier_fraction:.1f}% of pixel residuals beyond 3 sigma")
+                 f"({result.windows_failed} failed), {result.observations} stereo observations")
+    tail = (f"{100 * result.outlier_fraction:.2f}% of {result.tail_components} pixel residual components beyond "
+            f"{TAIL:g} sigma (a Gaussian: {100 * GAUSSIAN_TAIL:.2f}%)")
+    if result.heavy_tailed is None:
+        lines.append(f"{tail}: too few to test the tail; the smoother's kernel is left as configured")
+    else:
+        verdict = "heavier than Gaussian" if result.heavy_tailed else "consistent with a Gaussian"
+        lines.append(f"{tail}: {verdict}, robust_kernel = \"{result.robust_kernel}\"")
     weak = [c for c in COMPONENTS if not result.identifiable.get(c, False)]
     if weak:
         lines.append(f"not identifiable from this data (kept at the starting value): {', '.join(weak)}")
@@ -64,7 +70,15 @@ def toml_text(result: Calibration, names: list[str]) -> str:
              f"pixel_sigma = {toml_value(float(n.pixel_sigma))}"]
     if any(n.velocity_bias):
         lines.append(f"velocity_bias = {toml_value(tuple(float(v) for v in n.velocity_bias))}")
+    if result.robust_kernel is not None:
+        lines += ["", "[isam2]", f"robust_kernel = {toml_value(result.robust_kernel)}"]
     return "\n".join(lines) + "\n"
+
+
+def apply(cfg: RunConfig, result: Calibration) -> RunConfig:
+    """``cfg`` with the fitted noise and the kernel the tail test chose (when it could judge)."""
+    isam2 = cfg.isam2 if result.robust_kernel is None else dataclasses.replace(cfg.isam2, robust_kernel=result.robust_kernel)
+    return dataclasses.replace(cfg, noise=result.noise, isam2=isam2)
 
 
 def write_toml(path: Path, result: Calibration, names: list[str]) -> None:

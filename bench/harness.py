@@ -188,7 +188,7 @@ def bench(loaded: Sequence[Dataset], cfg: config_mod.RunConfig, out: Path, jobs:
     if calibrate_noise:
         for name, dataset in by_name.items():  # the noise of each dataset fitted from its own data
             fits[name] = calibrate.fit([dataset], cfg.noise, calibrate.settings())
-            configs[name] = dataclasses.replace(cfg, noise=fits[name].noise)
+            configs[name] = calibrate.apply(cfg, fits[name])
             print(f"{name}: " + calibrate.describe(fits[name]).replace("\n", "\n  "))
     results = run_all(by_name, configs, jobs)
     summary = {"datasets": {}, "preset": preset, "calibrated": bool(calibrate_noise),

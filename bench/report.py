@@ -61,13 +61,14 @@ def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:
     fitted = [[name, " ".join(f"{v:.3g}" for v in c["process_noise"]), f"{c['pixel_sigma']:.3g}",
                " ".join(f"{v:.3g}" for v in c["velocity_bias"]),
                "yes" if c["converged"] else "NO", _f(c["iterations"]),
-               ", ".join(k for k, ok in c["identifiable"].items() if not ok) or "—"]
+               ", ".join(k for k, ok in c["identifiable"].items() if not ok) or "—",
+               f"{100 * c['outlier_fraction']:.2f}% → {c.get('robust_kernel') or 'as configured'}"]
               for name, d in summary["datasets"].items() if (c := d.get("calibration"))]
     if fitted:
         tabs.insert(1, ("Noise fitted from the data (vislam calibrate)",
                         ["dataset", "process noise [dp; dθ] (m²/s, rad²/s)", "pixel σ [px]",
                          "velocity bias [v; ω] (m/s, rad/s)", "converged", "iterations",
-                         "not identifiable"], fitted))
+                         "not identifiable", "pixel tail > 3σ (Gaussian 0.27%) → iSAM2 kernel"], fitted))
     return tabs
 
 
@@ -86,7 +87,7 @@ NOTES = [
 ]
 
 
-def robust_note(config: dict) -> str:
+def robust_note(config: dict, calibrated: bool = False) -> str:
     """Where the EKF's and iSAM2's treatments of outliers differ in this bench, and why."""
     ekf, sm, noise = config.get("ekf", {}), config.get("isam2", {}), config.get("noise", {})
     p, k = ekf.get("chi2_probability"), sm.get("robust_k")
@@ -102,6 +103,8 @@ def robust_note(config: dict) -> str:
         + (f"and rejects an observation of a known landmark only if its predicted reprojection fails the χ²(4) {gate} "
            f"test and is off by more than {floor} px." if gate is not None else "and rejects nothing by reprojection.")
         + " The d² and map comparison below therefore also reflect these differences on data with outliers."
+        + (" With --calibrate each dataset's iSAM2 kernel is the one its calibration's tail test chose (table above)."
+           if calibrated else "")
     )
 
 
@@ -119,7 +122,7 @@ def markdown(summary: dict, figures: dict[str, list[tuple[str, str]]]) -> str:
         lines += [f"## {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
         lines += ["| " + " | ".join(r) + " |" for r in rows]
         lines.append("")
-    lines += ["## Notes", ""] + [f"- {n}" for n in NOTES + [robust_note(summary.get("config", {}))]] + [""]
+    lines += ["## Notes", ""] + [f"- {n}" for n in NOTES + [robust_note(summary.get("config", {}), bool(summary.get("calibrated")))]] + [""]
     for name, figs in figures.items():
         lines += [f"## {name}", ""]
         for fname, caption in figs:
@@ -139,7 +142,7 @@ def _html(summary: dict, figures: dict[str, list[tuple[str, str]]], folder: Path
         parts.append(f"<h2>{esc(title)}</h2><table><tr>" + "".join(f"<th>{esc(h)}</th>" for h in header) + "</tr>")
         parts += ["<tr>" + "".join(f"<td>{esc(c)}</td>" for c in r) + "</tr>" for r in rows]
         parts.append("</table>")
-    notes = NOTES + [robust_note(summary.get("config", {}))]
+    notes = NOTES + [robust_note(summary.get("config", {}), bool(summary.get("calibrated")))]
     parts.append("<h2>Notes</h2><ul>" + "".join(f"<li>{esc(n)}</li>" for n in notes) + "</ul>")
     for name, figs in figures.items():
         parts.append(f"<h2>{esc(name)}</h2>")

@@ -30,6 +30,15 @@ integrated velocities. The window solutions absorb part of a bias, so each step 
 the iteration approaches the fixed point from one side (dividing by ``1 - h`` overshoots and
 oscillates on drives with few features).
 
+The tail test chooses the smoother's robust kernel. Under the fitted Gaussian model a studentised
+pixel residual component (without Huber's weight, :func:`unweighted`) lies beyond ``TAIL = 3`` with
+probability ``p = 0.27%``, so of ``n`` components the count beyond it is binomial ``(n, p)``. More than
+its one-sided 99.9% point (normal approximation, ``n p + 3.09 sqrt(n p (1 - p))``; not judged when
+``n p < 10``) rejects the Gaussian tail: then the data hold gross errors that Huber still lets pull with
+a constant influence, and ``robust_kernel = "geman-mcclure"`` (redescending: their influence goes to zero)
+is recommended; otherwise Huber, which costs nothing on Gaussian data where Geman-McClure down-weights
+inliers and loses accuracy.
+
 Nothing here reads ground truth.
 """
 
@@ -51,6 +60,10 @@ MAD_TO_SIGMA = 1.4826  # sigma of a Gaussian / its median absolute deviation
 _GAUGE_SIGMA = 1e-6  # the prior holding each window's first pose
 _GTSAM_TO_OURS = np.array([3, 4, 5, 0, 1, 2])  # GTSAM row [dtheta; dp] -> our axis [dp; dtheta]
 COMPONENTS = ("q_px", "q_py", "q_pz", "q_rx", "q_ry", "q_rz", "pixel")
+TAIL = 3.0  # |t| of a pixel residual component counted by the tail test
+GAUSSIAN_TAIL = math.erfc(TAIL / math.sqrt(2.0))  # P(|N(0, 1)| > TAIL) = 0.27%
+TAIL_Z = 3.09  # the normal's one-sided 99.9% point
+MIN_EXPECTED_TAIL = 10.0  # n p below which the normal approximation of the count fails: no verdict
 
 
 @dataclass(frozen=True)
@@ -94,7 +107,16 @@ class Calibration:
     windows: int = 0
     windows_failed: int = 0
     observations: int = 0  # stereo observations in the window graphs
-    outlier_fraction: float = 0.0  # of stereo residual components with |t| > 3 (a Gaussian has 0.27%)
+    outlier_fraction: float = 0.0  # of stereo residual components with |t| > TAIL (a Gaussian has 0.27%)
+    tail_components: int = 0  # the n of the tail test
+    heavy_tailed: bool | None = None  # the tail test's verdict (None: too few residuals to judge)
+
+    @property
+    def robust_kernel(self) -> str | None:
+        """The smoother's kernel the tail test recommends (module docstring); None without a verdict."""
+        if self.heavy_tailed is None:
+            return None
+        return "geman-mcclure" if self.heavy_tailed else "huber"
 
     def summary(self) -> dict:
         n = self.noise
@@ -103,7 +125,8 @@ class Calibration:
             "velocity_bias": list(n.velocity_bias), "converged": self.converged, "iterations": self.iterations,
             "redundancy": self.redundancy, "identifiable": self.identifiable, "windows": self.windows,
             "windows_failed": self.windows_failed, "observations": self.observations,
-            "outlier_fraction": self.outlier_fraction, "history": self.history,
+            "outlier_fraction": self.outlier_fraction, "tail_components": self.tail_components,
+            "heavy_tailed": self.heavy_tailed, "robust_kernel": self.robust_kernel, "history": self.history,
         }
 
 
@@ -257,7 +280,16 @@ def _studentised(w: _Window, noise: NoiseModel, cfg: CalibrationConfig):
     # the residual per second, -r sqrt(tau q) / tau: GTSAM's error is Local(measured, X1^-1 X2), the
     # visual motion less the measured one, which a velocity bias b makes -tau b
     per_second = -rb * np.sqrt(np.asarray(noise.process_noise) / tau[:, None])
-    return rb, hb, per_second, r[6 + 6 * nb:], h[6 + 6 * nb:]
+    return rb, hb, per_second, r[6 + 6 * nb:], h[6 + 6 * nb:], unweighted(r[6 + 6 * nb:], cfg.huber_k)
+
+
+def unweighted(r: np.ndarray, k: float) -> np.ndarray:
+    """The stereo residuals (3 n,) without Huber's weight. GTSAM whitens a robust factor's rows by
+    ``sqrt(w)`` with ``w = min(1, k / |e|)`` of its whitened 3-vector ``e``, so the weighted norm is
+    ``sqrt(k |e|)`` beyond ``k`` and ``e = r |r| / k`` there (below ``k``, ``e = r``)."""
+    e = r.reshape(-1, 3)
+    norm = np.linalg.norm(e, axis=1, keepdims=True)
+    return (e * np.maximum(1.0, norm / k)).ravel()
 
 
 TRIM = 3.0  # robust_scale keeps |t| <= TRIM times the MAD scale
@@ -285,6 +317,7 @@ class _Residuals:
     per_second: np.ndarray  # (n, 6) the same residuals in velocity units (bias estimate)
     pixel: np.ndarray  # (m,) whitened stereo residual components
     pixel_leverage: np.ndarray  # (m,)
+    pixel_unweighted: np.ndarray  # (m,) the same without the Huber weight (the tail test)
 
     def redundancy(self) -> dict[str, float]:
         out = {c: float(np.sum(1 - self.between_leverage[:, a])) for a, c in enumerate(COMPONENTS[:6])}
@@ -319,7 +352,8 @@ def calibrate(datasets: list[Dataset], noise: NoiseModel = NoiseModel(), config:
     bias = np.asarray(noise.velocity_bias, dtype=float).copy()
     step_s = float(np.median(np.concatenate([np.diff(ds.timestamps) for ds in datasets])))
     history, converged, failed = [], False, 0
-    redundancy, outliers, identifiable = {}, 0.0, {c: False for c in COMPONENTS}
+    redundancy, identifiable = {}, {c: False for c in COMPONENTS}
+    tail = np.zeros(0)
     iteration = 0
     for iteration in range(1, config.max_iterations + 1):
         current = dataclasses.replace(noise, process_noise=tuple(q), pixel_sigma=pixel, velocity_bias=tuple(bias))
@@ -340,7 +374,7 @@ def calibrate(datasets: list[Dataset], noise: NoiseModel = NoiseModel(), config:
         t_pixel = res.pixel[use] / np.sqrt(1 - res.pixel_leverage[use])
         if identifiable["pixel"] and t_pixel.size:
             scale[6] = robust_scale(t_pixel)
-        outliers = float(np.mean(np.abs(t_pixel / scale[6]) > 3.0)) if t_pixel.size else 0.0
+        tail = res.pixel_unweighted[use] / np.sqrt(1 - res.pixel_leverage[use]) / scale[6]
         q, pixel, bias = q * scale[:6] ** 2, pixel * scale[6], bias + step_bias
         for a, c in enumerate(COMPONENTS[:6]):  # what the data cannot tell keeps its starting value
             if not identifiable[c]:
@@ -360,5 +394,12 @@ def calibrate(datasets: list[Dataset], noise: NoiseModel = NoiseModel(), config:
             break
     fitted = dataclasses.replace(noise, process_noise=tuple(float(v) for v in q), pixel_sigma=pixel,
                                  velocity_bias=tuple(float(v) for v in bias))
+    beyond, n = int(np.sum(np.abs(tail) > TAIL)), tail.size
+    heavy = None if n * GAUSSIAN_TAIL < MIN_EXPECTED_TAIL else bool(beyond > tail_limit(n))
     return Calibration(fitted, converged, iteration, redundancy, identifiable, history, len(windows), failed,
-                       int(sum(w.ids.size for w in windows)), outliers)
+                       int(sum(w.ids.size for w in windows)), beyond / n if n else 0.0, n, heavy)
+
+
+def tail_limit(n: int) -> float:
+    """The one-sided 99.9% point of the count beyond ``TAIL`` of ``n`` Gaussian components."""
+    return n * GAUSSIAN_TAIL + TAIL_Z * math.sqrt(n * GAUSSIAN_TAIL * (1.0 - GAUSSIAN_TAIL))

@@ -8,10 +8,13 @@ from vislam.bench.cli import main
 from vislam.core.datasets import synthetic
 from vislam.core.estimation import NoiseModel
 from vislam.smoothers.calibration import (
+    GAUSSIAN_TAIL,
     CalibrationConfig,
     _leverages,
     calibrate,
     robust_scale,
+    tail_limit,
+    unweighted,
 )
 from vislam.smoothers.factors import L, X
 
@@ -76,6 +79,39 @@ def test_calibration_recovers_the_noise_of_synthetic_drives(seed):
     assert abs(cal.noise.pixel_sigma - 1.0) < 4 * np.sqrt(1 / (2 * cal.redundancy["pixel"])) + 0.01
     tau = 1.0 / cfg.rate_hz
     np.testing.assert_array_less(np.abs(np.array(cal.noise.velocity_bias) - BIAS), 4 * np.sqrt(true_q / (tau * r)))
+    # Gaussian pixels: the tail test's limit is the count's 99.9% point, a false alarm per drive of 0.1%
+    assert cal.heavy_tailed is False and cal.robust_kernel == "huber", cal.outlier_fraction
+
+
+@pytest.mark.parametrize("fraction", [0.0, 0.005])
+def test_the_tail_test_finds_gross_errors(fraction):
+    """The generator's outliers (uniform pixels) in 0.5% of the observations of a drive with Gaussian
+    pixels: the share of residual components beyond 3 sigma rises from a Gaussian's 0.27% (limit: the
+    binomial count's 99.9% point) and the redescending kernel is chosen; without them it is not."""
+    drive = synthetic.generate(synthetic.preset("small", seed=0, outlier_fraction=fraction))
+    cal = calibrate([drive], NoiseModel(), CalibrationConfig())
+    assert cal.tail_components * GAUSSIAN_TAIL >= 10  # enough residuals for a verdict
+    assert cal.heavy_tailed is (fraction > 0), cal.outlier_fraction
+    assert cal.robust_kernel == ("geman-mcclure" if fraction > 0 else "huber")
+    assert (cal.outlier_fraction * cal.tail_components > tail_limit(cal.tail_components)) is (fraction > 0)
+
+
+def test_unweighted_undoes_gtsams_huber_weight():
+    """A Huber stereo factor's whitened residual, unweighted, equals the plain factor's (GTSAM's own
+    whitening), inside and beyond the threshold."""
+    K = gtsam.Cal3_S2Stereo(500.0, 500.0, 0.0, 320.0, 240.0, 0.5)
+    values = gtsam.Values()
+    values.insert(X(0), gtsam.Pose3())
+    values.insert(L(0), np.array([1.0, 0.5, 10.0]))
+    z = gtsam.StereoCamera(gtsam.Pose3(), K).project(values.atPoint3(L(0)))
+    k = 2.8
+    for offset in (0.5, 2.0, 6.0, 40.0):
+        meas = gtsam.StereoPoint2(z.uL() + offset, z.uR() - 0.3 * offset, z.v() + 0.5 * offset)
+        plain = gtsam.noiseModel.Isotropic.Sigma(3, 1.0)
+        robust = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(k), plain)
+        r = [-gtsam.GenericStereoFactor3D(meas, model, X(0), L(0), K).linearize(values).jacobian()[1] for model in (robust, plain)]
+        np.testing.assert_allclose(unweighted(r[0], k), r[1], rtol=1e-9)
+        assert (np.linalg.norm(r[1]) > k) == (np.linalg.norm(r[0]) < np.linalg.norm(r[1]))  # weighted only beyond k
 
 
 def test_a_wrong_starting_noise_ends_at_the_same_fit(small_drive):
