@@ -139,6 +139,7 @@ def test_cli_calibrate_writes_a_config_that_run_takes(tmp_path, capsys):
     dumped = capsys.readouterr().out
     fitted = [line for line in out.read_text().splitlines() if line.startswith("pixel_sigma")][0]
     assert fitted in dumped
+    assert 'robust_kernel = "huber"' in out.read_text() and "consistent with a Gaussian" in text  # the tail test's verdict
     assert main(["calibrate", "synthetic-small", "--out", str(out), "--truth", str(out)]) == 2
 
 
@@ -159,3 +160,21 @@ def test_every_backend_integrates_the_velocities_less_the_bias(backend):
     if backend == "deadreckon":
         plain = runner.run(drive, backend, config.RunConfig(), progress=False).estimate
         assert np.linalg.norm(plain.world_T_imu[-1, :3, 3] - drive.gt_world_T_imu[-1, :3, 3]) > 0.1
+
+
+@pytest.mark.parametrize("heavy, kernel", [(True, "geman-mcclure"), (False, "huber"), (None, "as configured")])
+def test_bench_calibrate_applies_the_kernel_the_tail_test_chose(heavy, kernel):
+    """`vislam bench --calibrate` runs iSAM2 with the tail test's kernel, and keeps the configured one
+    when the test gave no verdict."""
+    import dataclasses
+
+    from vislam.bench import calibrate as bench_calibrate, config
+    from vislam.smoothers.calibration import Calibration
+
+    fitted = NoiseModel(pixel_sigma=0.7)
+    result = Calibration(fitted, True, 3, {}, {}, heavy_tailed=heavy)
+    base = dataclasses.replace(config.RunConfig(), isam2=dataclasses.replace(config.RunConfig().isam2, robust_kernel="geman-mcclure"))
+    for cfg in (config.RunConfig(), base):
+        applied = bench_calibrate.apply(cfg, result)
+        assert applied.noise == fitted
+        assert applied.isam2.robust_kernel == (cfg.isam2.robust_kernel if heavy is None else kernel)
