@@ -50,13 +50,13 @@ def describe(result: Calibration) -> str:
     state = "converged" if result.converged else "did NOT converge"
     lines.append(f"{state} after {result.iterations} iteration(s); {result.windows} windows "
                  f"({result.windows_failed} failed), {result.observations} stereo observations")
-    tail = (f"{100 * result.outlier_fraction:.2f}% of {result.tail_components} pixel residual components beyond "
-            f"{TAIL:g} sigma (a Gaussian: {100 * GAUSSIAN_TAIL:.2f}%)")
-    if result.heavy_tailed is None:
-        lines.append(f"{tail}: too few to test the tail; the smoother's kernel is left as configured")
+    tail = (f"{100 * result.outlier_fraction:.2f}% of {result.tail_components} pixel residual components within the "
+            f"gate beyond {TAIL:g} sigma (a Gaussian: {100 * GAUSSIAN_TAIL:.2f}%)")
+    if result.robust_kernel is None:
+        lines.append(f"{tail}: too few to choose the smoother's kernel, left as configured")
     else:
-        verdict = "heavier than Gaussian" if result.heavy_tailed else "consistent with a Gaussian"
-        lines.append(f"{tail}: {verdict}, robust_kernel = \"{result.robust_kernel}\"")
+        v = ", ".join(f"{name} {value:.3g}" for name, value in result.kernel_variance.items())
+        lines.append(f"{tail}; asymptotic variance {v}: robust_kernel = \"{result.robust_kernel}\"")
     weak = [c for c in COMPONENTS if not result.identifiable.get(c, False)]
     if weak:
         lines.append(f"not identifiable from this data (kept at the starting value): {', '.join(weak)}")
@@ -71,14 +71,24 @@ def toml_text(result: Calibration, names: list[str]) -> str:
     if any(n.velocity_bias):
         lines.append(f"velocity_bias = {toml_value(tuple(float(v) for v in n.velocity_bias))}")
     if result.robust_kernel is not None:
-        lines += ["", "[isam2]", f"robust_kernel = {toml_value(result.robust_kernel)}"]
+        lines += ["", "[isam2]"] + [f"{key} = {toml_value(value)}" for key, value in KERNEL_SETTINGS[result.robust_kernel].items()]
     return "\n".join(lines) + "\n"
 
 
+# The [isam2] settings that come with the chosen kernel. GTSAM weighs a robust factor when it linearises
+# it, and a redescending weight changes fast with the estimate: with linearisations up to 10 updates
+# old, Geman-McClure's iSAM2 result branches (4-DoF ATE under 1e-6 changes of the pixel sigma: 0020
+# 4.75-5.69 m, 0027 5.86-9.73 m), relinearised at every update it does far less (5.74-5.80 m, 5.65-7.08 m).
+KERNEL_SETTINGS = {"huber": {"robust_kernel": "huber"},
+                   "geman-mcclure": {"robust_kernel": "geman-mcclure", "relinearize_skip": 1}}
+
+
 def apply(cfg: RunConfig, result: Calibration) -> RunConfig:
-    """``cfg`` with the fitted noise and the kernel the tail test chose (when it could judge)."""
-    isam2 = cfg.isam2 if result.robust_kernel is None else dataclasses.replace(cfg.isam2, robust_kernel=result.robust_kernel)
-    return dataclasses.replace(cfg, noise=result.noise, isam2=isam2)
+    """``cfg`` with the fitted noise and the kernel (`KERNEL_SETTINGS`) the fit chose, when it could."""
+    if result.robust_kernel is None:
+        return dataclasses.replace(cfg, noise=result.noise)
+    return dataclasses.replace(cfg, noise=result.noise,
+                               isam2=dataclasses.replace(cfg.isam2, **KERNEL_SETTINGS[result.robust_kernel]))
 
 
 def write_toml(path: Path, result: Calibration, names: list[str]) -> None:

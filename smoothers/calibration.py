@@ -30,14 +30,18 @@ integrated velocities. The window solutions absorb part of a bias, so each step 
 the iteration approaches the fixed point from one side (dividing by ``1 - h`` overshoots and
 oscillates on drives with few features).
 
-The tail test chooses the smoother's robust kernel. Under the fitted Gaussian model a studentised
-pixel residual component (without Huber's weight, :func:`unweighted`) lies beyond ``TAIL = 3`` with
-probability ``p = 0.27%``, so of ``n`` components the count beyond it is binomial ``(n, p)``. More than
-its one-sided 99.9% point (normal approximation, ``n p + 3.09 sqrt(n p (1 - p))``; not judged when
-``n p < 10``) rejects the Gaussian tail: then the data hold gross errors that Huber still lets pull with
-a constant influence, and ``robust_kernel = "geman-mcclure"`` (redescending: their influence goes to zero)
-is recommended; otherwise Huber, which costs nothing on Gaussian data where Geman-McClure down-weights
-inliers and loses accuracy.
+The smoother's robust kernel is chosen by the asymptotic variance it would give on these residuals
+(Huber 1964; Hampel et al., *Robust Statistics*, 1986, 4.2): an M-estimator with the radial weight
+``w(r)`` of the whitened 3-vector ``e`` (``psi(e) = w(|e|) e``) has, for isotropic ``e``, the
+variance ``V = (E[w^2 r^2] / 3) / (E[w] + E[r w'(r)] / 3)^2`` relative to least squares on Gaussian
+data (the sandwich ``E[psi psi^T] E[d psi / d e]^-2``). The expectations are taken over the
+studentised stereo residuals of the last iteration, without Huber's weight (:func:`unweighted`), of
+the observations the smoother's reprojection gate would keep (every coordinate within ``gate_px``:
+beyond it the gate, not the kernel, rejects). :func:`kernel_weights` has Huber's and Geman-McClure's
+``w`` and ``r w'`` at the smoother's threshold; the smaller ``V`` wins. On Gaussian residuals Huber
+gives ~1.00 and Geman-McClure ~1.17 (it down-weights inliers); when moderate errors within the gate
+are common, Huber's constant pull of each inflates its ``V`` and the redescending kernel wins. No
+choice is made from fewer observations than would put 10 Gaussian components beyond 3 sigma.
 
 Nothing here reads ground truth.
 """
@@ -54,16 +58,17 @@ import numpy as np
 from vislam.core.datasets.base import Dataset
 from vislam.core.estimation import NoiseModel, motion_increment, repeated_rows
 from vislam.smoothers import factors
+from vislam.smoothers.config import ROBUST_KERNELS
 from vislam.smoothers.factors import L, X
 
 MAD_TO_SIGMA = 1.4826  # sigma of a Gaussian / its median absolute deviation
 _GAUGE_SIGMA = 1e-6  # the prior holding each window's first pose
+_STEREO_SIGMA_RATIOS = np.array([1.0, 1.0, 1.0 / math.sqrt(2.0)])  # (uL, uR, v) sigmas / pixel_sigma (factors.stereo_noise)
 _GTSAM_TO_OURS = np.array([3, 4, 5, 0, 1, 2])  # GTSAM row [dtheta; dp] -> our axis [dp; dtheta]
 COMPONENTS = ("q_px", "q_py", "q_pz", "q_rx", "q_ry", "q_rz", "pixel")
-TAIL = 3.0  # |t| of a pixel residual component counted by the tail test
+TAIL = 3.0  # |t| of a pixel residual component counted in the reported tail share
 GAUSSIAN_TAIL = math.erfc(TAIL / math.sqrt(2.0))  # P(|N(0, 1)| > TAIL) = 0.27%
-TAIL_Z = 3.09  # the normal's one-sided 99.9% point
-MIN_EXPECTED_TAIL = 10.0  # n p below which the normal approximation of the count fails: no verdict
+MIN_EXPECTED_TAIL = 10.0  # Gaussian components beyond TAIL the kernel choice needs to see
 
 
 @dataclass(frozen=True)
@@ -80,6 +85,7 @@ class CalibrationConfig:
     min_redundancy: float = 20.0  # per component; below it the value is kept and reported
     max_leverage: float = 0.95  # residual components with a larger leverage carry no information
     huber_k: float = 2.8  # on the whitened stereo residual, as the smoother's default
+    gate_px: float = 10.0  # the smoother's reprojection floor (ISAM2Config.reprojection_floor_px): the tail test's bound
     fit_velocity_bias: bool = True
     lm_iterations: int = 30
 
@@ -90,8 +96,8 @@ class CalibrationConfig:
             raise ValueError("max_iterations and lm_iterations must be >= 1")
         if not 0 < self.tolerance < 1 or not 0 < self.se_tolerance < 1 or not 0 < self.max_leverage < 1:
             raise ValueError("tolerance, se_tolerance and max_leverage must lie in (0, 1)")
-        if self.min_redundancy < 0 or not self.huber_k > 0:
-            raise ValueError("min_redundancy must be >= 0 and huber_k > 0")
+        if self.min_redundancy < 0 or not self.huber_k > 0 or not self.gate_px > 0:
+            raise ValueError("min_redundancy must be >= 0, huber_k and gate_px > 0")
 
 
 @dataclass
@@ -108,15 +114,13 @@ class Calibration:
     windows_failed: int = 0
     observations: int = 0  # stereo observations in the window graphs
     outlier_fraction: float = 0.0  # of stereo residual components with |t| > TAIL (a Gaussian has 0.27%)
-    tail_components: int = 0  # the n of the tail test
-    heavy_tailed: bool | None = None  # the tail test's verdict (None: too few residuals to judge)
+    tail_components: int = 0  # the components behind outlier_fraction and kernel_variance
+    kernel_variance: dict[str, float] = field(default_factory=dict)  # asymptotic V per kernel (module docstring)
 
     @property
     def robust_kernel(self) -> str | None:
-        """The smoother's kernel the tail test recommends (module docstring); None without a verdict."""
-        if self.heavy_tailed is None:
-            return None
-        return "geman-mcclure" if self.heavy_tailed else "huber"
+        """The kernel with the smallest asymptotic variance on the residuals; None when too few to tell."""
+        return min(self.kernel_variance, key=self.kernel_variance.get) if self.kernel_variance else None
 
     def summary(self) -> dict:
         n = self.noise
@@ -126,7 +130,7 @@ class Calibration:
             "redundancy": self.redundancy, "identifiable": self.identifiable, "windows": self.windows,
             "windows_failed": self.windows_failed, "observations": self.observations,
             "outlier_fraction": self.outlier_fraction, "tail_components": self.tail_components,
-            "heavy_tailed": self.heavy_tailed, "robust_kernel": self.robust_kernel, "history": self.history,
+            "kernel_variance": self.kernel_variance, "robust_kernel": self.robust_kernel, "history": self.history,
         }
 
 
@@ -374,7 +378,11 @@ def calibrate(datasets: list[Dataset], noise: NoiseModel = NoiseModel(), config:
         t_pixel = res.pixel[use] / np.sqrt(1 - res.pixel_leverage[use])
         if identifiable["pixel"] and t_pixel.size:
             scale[6] = robust_scale(t_pixel)
-        tail = res.pixel_unweighted[use] / np.sqrt(1 - res.pixel_leverage[use]) / scale[6]
+        # the kernel choice sees what passes the smoother's reprojection floor: beyond it the gate rejects
+        pixel_error = np.abs(res.pixel_unweighted.reshape(-1, 3)) * pixel * _STEREO_SIGMA_RATIOS
+        whole = (res.pixel_leverage.reshape(-1, 3) < config.max_leverage).all(axis=1)
+        inside = np.repeat(whole & (pixel_error.max(axis=1) <= config.gate_px), 3)
+        tail = res.pixel_unweighted[inside] / np.sqrt(1 - res.pixel_leverage[inside]) / scale[6]  # (3 n,), whole observations
         q, pixel, bias = q * scale[:6] ** 2, pixel * scale[6], bias + step_bias
         for a, c in enumerate(COMPONENTS[:6]):  # what the data cannot tell keeps its starting value
             if not identifiable[c]:
@@ -394,12 +402,27 @@ def calibrate(datasets: list[Dataset], noise: NoiseModel = NoiseModel(), config:
             break
     fitted = dataclasses.replace(noise, process_noise=tuple(float(v) for v in q), pixel_sigma=pixel,
                                  velocity_bias=tuple(float(v) for v in bias))
-    beyond, n = int(np.sum(np.abs(tail) > TAIL)), tail.size
-    heavy = None if n * GAUSSIAN_TAIL < MIN_EXPECTED_TAIL else bool(beyond > tail_limit(n))
+    n = tail.size
+    variance = {}
+    if n * GAUSSIAN_TAIL >= MIN_EXPECTED_TAIL:
+        r = np.linalg.norm(tail.reshape(-1, 3), axis=1)
+        variance = {name: asymptotic_variance(*kernel_weights(name, r, config.huber_k), r) for name in ROBUST_KERNELS}
     return Calibration(fitted, converged, iteration, redundancy, identifiable, history, len(windows), failed,
-                       int(sum(w.ids.size for w in windows)), beyond / n if n else 0.0, n, heavy)
+                       int(sum(w.ids.size for w in windows)), float(np.mean(np.abs(tail) > TAIL)) if n else 0.0, n,
+                       variance)
 
 
-def tail_limit(n: int) -> float:
-    """The one-sided 99.9% point of the count beyond ``TAIL`` of ``n`` Gaussian components."""
-    return n * GAUSSIAN_TAIL + TAIL_Z * math.sqrt(n * GAUSSIAN_TAIL * (1.0 - GAUSSIAN_TAIL))
+def kernel_weights(kernel: str, r: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:
+    """``w(r)`` and ``r w'(r)`` of a kernel of `vislam.smoothers.config.ROBUST_KERNELS` with threshold ``k``:
+    Huber ``w = min(1, k / r)``; Geman-McClure ``w = (k^2 / (k^2 + r^2))^2``, ``r w' = -4 r^2 k^4 / (k^2 + r^2)^3``."""
+    if kernel == "huber":
+        return np.minimum(1.0, k / r), np.where(r > k, -k / r, 0.0)
+    if kernel == "geman-mcclure":
+        return (k**2 / (k**2 + r**2)) ** 2, -4.0 * r**2 * k**4 / (k**2 + r**2) ** 3
+    raise ValueError(f"no weights for kernel {kernel!r}")
+
+
+def asymptotic_variance(w: np.ndarray, r_dw: np.ndarray, r: np.ndarray) -> float:
+    """``V = (E[w^2 r^2] / 3) / (E[w] + E[r w'] / 3)^2`` of a radial M-estimator in 3-D (module docstring):
+    1 for least squares on Gaussian residuals."""
+    return float(np.mean(w**2 * r**2) / 3.0 / (np.mean(w) + np.mean(r_dw) / 3.0) ** 2)

@@ -1,5 +1,6 @@
 """Oracles and helpers the tests share: an independent matrix exponential, the textbook dense joint EKF,
-one EKF run and ATE, random covariances, the course layout written independently, the real data."""
+one EKF run and ATE, random covariances, the course layout written independently, the real data, the
+course tracker's lag."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from vislam.core import se3
-from vislam.core.datasets import npzio
+from vislam.core.datasets import Observations, npzio
 from vislam.core.estimation import Frame, NoiseModel, frames
 from vislam.filters import ekf_update as upd
 from vislam.filters.ekf import EKF, EKFConfig
@@ -134,3 +135,21 @@ def course_arrays(ds, **changes):
 
 def make_frame(k, ids, pixels, u=np.zeros(6), tau=0.1):
     return Frame(k, 0.1 * k, tau if k else 0.0, np.asarray(u, float), np.asarray(ids), np.asarray(pixels, float))
+
+
+def with_lag(clean: Observations, repeated: set[int]) -> Observations:
+    """What the course's tracker records: a track's row at frame k is its clean row at k - n, n the
+    repeated frames after its first sighting up to k; so at a repeat every tracked row copies the last.
+    (A row whose k - n the track did not see is left out.)"""
+    frames, ids, z = clean.frames_of_rows(), clean.landmark_ids, clean.pixels
+    rows = []
+    for lid in np.unique(ids):
+        sel = np.flatnonzero(ids == lid)
+        own = {int(k): z[i] for i, k in zip(sel, frames[sel])}
+        first = min(own)
+        for k in sorted(own):
+            lag = sum(1 for j in repeated if first < j <= k)
+            if k - lag in own:
+                rows.append((k, lid, own[k - lag]))
+    k, lid, px = zip(*rows)
+    return Observations.from_triplets(clean.frame_ptr.size - 1, np.array(k), np.array(lid), np.array(px))

@@ -13,9 +13,11 @@ from vislam.smoothers.calibration import (
     _leverages,
     calibrate,
     robust_scale,
-    tail_limit,
+    asymptotic_variance,
+    kernel_weights,
     unweighted,
 )
+from vislam.smoothers.config import ROBUST_KERNELS
 from vislam.smoothers.factors import L, X
 
 
@@ -79,21 +81,52 @@ def test_calibration_recovers_the_noise_of_synthetic_drives(seed):
     assert abs(cal.noise.pixel_sigma - 1.0) < 4 * np.sqrt(1 / (2 * cal.redundancy["pixel"])) + 0.01
     tau = 1.0 / cfg.rate_hz
     np.testing.assert_array_less(np.abs(np.array(cal.noise.velocity_bias) - BIAS), 4 * np.sqrt(true_q / (tau * r)))
-    # Gaussian pixels: the tail test's limit is the count's 99.9% point, a false alarm per drive of 0.1%
-    assert cal.heavy_tailed is False and cal.robust_kernel == "huber", cal.outlier_fraction
+    # Gaussian pixels: Huber's asymptotic variance ~1.00 against Geman-McClure's ~1.17
+    assert cal.robust_kernel == "huber", cal.kernel_variance
 
 
-@pytest.mark.parametrize("fraction", [0.0, 0.005])
-def test_the_tail_test_finds_gross_errors(fraction):
-    """The generator's outliers (uniform pixels) in 0.5% of the observations of a drive with Gaussian
-    pixels: the share of residual components beyond 3 sigma rises from a Gaussian's 0.27% (limit: the
-    binomial count's 99.9% point) and the redescending kernel is chosen; without them it is not."""
-    drive = synthetic.generate(synthetic.preset("small", seed=0, outlier_fraction=fraction))
+def lagging(ds, fraction, seed=0):
+    """The course tracker's fault (`vislam.core.datasets.repeats`) on a synthetic drive: ``fraction`` of
+    the frames repeated, every track through them lagging from then on."""
+    from dataclasses import replace
+
+    from helpers import with_lag
+
+    rng = np.random.default_rng(seed)
+    repeated = {int(k) for k in np.flatnonzero(rng.random(ds.num_frames) < fraction) if k > 0}
+    return replace(ds, observations=with_lag(ds.observations, repeated))
+
+
+@pytest.mark.parametrize("fault, kernel", [(None, "huber"), ("outliers", "huber"), ("lag", "geman-mcclure")])
+def test_the_kernel_with_the_smaller_asymptotic_variance_is_chosen(fault, kernel):
+    """Gaussian pixels: Huber (V ~ 1.00 against Geman-McClure's ~1.17, which down-weights inliers).
+    The generator's outliers (uniform pixels, 2% of the observations) lie beyond the reprojection
+    floor, where the gate rejects them: still Huber. The course tracker's lag with 10% of the frames
+    repeated (the course drives: 8-14%) makes errors of a few pixels inside the floor, where Huber's
+    constant pull costs: Geman-McClure (on the default drive, seeds 0-2, it takes iSAM2's ATE from
+    8.7-11.9 m to 3.8-7.2 m). The margins (>= 0.1 in V) are several times the sampling error of V
+    from ~10^4 residuals."""
+    drive = synthetic.generate(synthetic.preset("small", seed=0, outlier_fraction=0.02 if fault == "outliers" else 0.0))
+    if fault == "lag":
+        drive = lagging(drive, 0.1)
     cal = calibrate([drive], NoiseModel(), CalibrationConfig())
-    assert cal.tail_components * GAUSSIAN_TAIL >= 10  # enough residuals for a verdict
-    assert cal.heavy_tailed is (fraction > 0), cal.outlier_fraction
-    assert cal.robust_kernel == ("geman-mcclure" if fraction > 0 else "huber")
-    assert (cal.outlier_fraction * cal.tail_components > tail_limit(cal.tail_components)) is (fraction > 0)
+    assert cal.tail_components * GAUSSIAN_TAIL >= 10  # enough residuals for a choice
+    assert cal.robust_kernel == kernel, cal.kernel_variance
+    assert abs(cal.kernel_variance["huber"] - cal.kernel_variance["geman-mcclure"]) > 0.1, cal.kernel_variance
+
+
+def test_kernel_weights_match_gtsam():
+    """Our closed forms of ``w`` and ``r w'`` against GTSAM's own ``mEstimator.weight`` and a central
+    difference of it, inside and beyond the threshold."""
+    k, r, h = 2.8, np.array([0.3, 1.5, 2.7, 2.9, 5.0, 30.0]), 1e-6
+    for name, estimator in ROBUST_KERNELS.items():
+        m = estimator.Create(k)
+        w, r_dw = kernel_weights(name, r, k)
+        np.testing.assert_allclose(w, [m.weight(x) for x in r], rtol=1e-12)
+        numeric = r * np.array([(m.weight(x + h) - m.weight(x - h)) / (2 * h) for x in r])
+        np.testing.assert_allclose(r_dw, numeric, rtol=1e-5, atol=1e-9)
+    gauss = np.linalg.norm(np.random.default_rng(0).normal(size=(200000, 3)), axis=1)
+    assert abs(asymptotic_variance(np.ones_like(gauss), np.zeros_like(gauss), gauss) - 1.0) < 0.01  # least squares
 
 
 def test_unweighted_undoes_gtsams_huber_weight():
@@ -139,7 +172,7 @@ def test_cli_calibrate_writes_a_config_that_run_takes(tmp_path, capsys):
     dumped = capsys.readouterr().out
     fitted = [line for line in out.read_text().splitlines() if line.startswith("pixel_sigma")][0]
     assert fitted in dumped
-    assert 'robust_kernel = "huber"' in out.read_text() and "consistent with a Gaussian" in text  # the tail test's verdict
+    assert 'robust_kernel = "huber"' in out.read_text() and "asymptotic variance" in text  # the kernel choice
     assert main(["calibrate", "synthetic-small", "--out", str(out), "--truth", str(out)]) == 2
 
 
@@ -162,19 +195,22 @@ def test_every_backend_integrates_the_velocities_less_the_bias(backend):
         assert np.linalg.norm(plain.world_T_imu[-1, :3, 3] - drive.gt_world_T_imu[-1, :3, 3]) > 0.1
 
 
-@pytest.mark.parametrize("heavy, kernel", [(True, "geman-mcclure"), (False, "huber"), (None, "as configured")])
-def test_bench_calibrate_applies_the_kernel_the_tail_test_chose(heavy, kernel):
-    """`vislam bench --calibrate` runs iSAM2 with the tail test's kernel, and keeps the configured one
-    when the test gave no verdict."""
+@pytest.mark.parametrize("variance, kernel", [({"huber": 1.5, "geman-mcclure": 0.8}, "geman-mcclure"),
+                                               ({"huber": 1.0, "geman-mcclure": 1.2}, "huber"), ({}, None)])
+def test_bench_calibrate_applies_the_kernel_the_fit_chose(variance, kernel):
+    """`vislam bench --calibrate` runs iSAM2 with the fit's kernel and its settings, and keeps the
+    configured ones when the fit could not choose."""
     import dataclasses
 
     from vislam.bench import calibrate as bench_calibrate, config
     from vislam.smoothers.calibration import Calibration
 
     fitted = NoiseModel(pixel_sigma=0.7)
-    result = Calibration(fitted, True, 3, {}, {}, heavy_tailed=heavy)
+    result = Calibration(fitted, True, 3, {}, {}, kernel_variance=variance)
     base = dataclasses.replace(config.RunConfig(), isam2=dataclasses.replace(config.RunConfig().isam2, robust_kernel="geman-mcclure"))
     for cfg in (config.RunConfig(), base):
         applied = bench_calibrate.apply(cfg, result)
         assert applied.noise == fitted
-        assert applied.isam2.robust_kernel == (cfg.isam2.robust_kernel if heavy is None else kernel)
+        assert result.robust_kernel == kernel
+        expected = cfg.isam2 if kernel is None else dataclasses.replace(cfg.isam2, **bench_calibrate.KERNEL_SETTINGS[kernel])
+        assert applied.isam2 == expected

@@ -6,7 +6,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from helpers import real_file
+from helpers import real_file, with_lag
 from vislam.core import datasets
 from vislam.core.datasets import Observations, repeats
 from vislam.core.datasets.base import Repair
@@ -23,21 +23,6 @@ def clean_tracks(rng, frames=60, landmarks=40):
             rows.append((k, lid, rng.uniform(10, 1200, 4)))
     k, lid, z = zip(*rows)
     return Observations.from_triplets(frames, np.array(k), np.array(lid), np.array(z))
-
-
-def with_lag(clean: Observations, repeated: set[int]) -> Observations:
-    """What the course's tracker records: a track's row at frame k is its clean row at k - n, n the
-    repeated frames after its first sighting up to k; so at a repeat every tracked row copies the last."""
-    frames, ids, z = clean.frames_of_rows(), clean.landmark_ids, clean.pixels
-    rows = []
-    for lid in np.unique(ids):
-        own = {int(k): z[i] for i, k in zip(np.flatnonzero(ids == lid), frames[ids == lid])}
-        first, last = min(own), max(own)
-        for k in range(first, last + 1):
-            lag = sum(1 for j in repeated if first < j <= k)
-            rows.append((k, lid, own[k - lag]))
-    k, lid, px = zip(*rows)
-    return Observations.from_triplets(clean.frame_ptr.size - 1, np.array(k), np.array(lid), np.array(px))
 
 
 def test_repair_inverts_the_lag_of_tracks_through_repeated_frames():
