@@ -62,13 +62,15 @@ def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:
                " ".join(f"{v:.3g}" for v in c["velocity_bias"]),
                "yes" if c["converged"] else "NO", _f(c["iterations"]),
                ", ".join(k for k, ok in c["identifiable"].items() if not ok) or "—",
-               f"{100 * c['outlier_fraction']:.2f}% → {c.get('robust_kernel') or 'as configured'}"]
+               f"{100 * c['outlier_fraction']:.2f}%; V " + " / ".join(f"{v:.2f}" for v in c.get("kernel_variance", {}).values())
+               + f" → {c.get('robust_kernel') or 'as configured'}"]
               for name, d in summary["datasets"].items() if (c := d.get("calibration"))]
     if fitted:
         tabs.insert(1, ("Noise fitted from the data (vislam calibrate)",
                         ["dataset", "process noise [dp; dθ] (m²/s, rad²/s)", "pixel σ [px]",
                          "velocity bias [v; ω] (m/s, rad/s)", "converged", "iterations",
-                         "not identifiable", "pixel tail > 3σ (Gaussian 0.27%) → iSAM2 kernel"], fitted))
+                         "not identifiable", "pixel tail > 3σ (Gaussian 0.27%); asymptotic variance Huber / Geman–McClure → iSAM2 kernel"],
+                        fitted))
     return tabs
 
 
@@ -103,7 +105,7 @@ def robust_note(config: dict, calibrated: bool = False) -> str:
         + (f"and rejects an observation of a known landmark only if its predicted reprojection fails the χ²(4) {gate} "
            f"test and is off by more than {floor} px." if gate is not None else "and rejects nothing by reprojection.")
         + " The d² and map comparison below therefore also reflect these differences on data with outliers."
-        + (" With --calibrate each dataset's iSAM2 kernel is the one its calibration's tail test chose (table above)."
+        + (" With --calibrate each dataset's iSAM2 kernel is the one its calibration chose (table above)."
            if calibrated else "")
     )
 
