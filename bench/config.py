@@ -33,9 +33,10 @@ PRESETS = {
     "default": RunConfig(),
     # The course files: `vislam calibrate 0020.npz 0022.npz 0027.npz 03.npz` pooled (converged in 5
     # iterations). Its velocity bias is left out: a bias belongs to one drive (fit it per file, or bench --calibrate).
-    # Each file's own tail test chose Geman-McClure (0020, 0022, 0027, 03: 6.2, 9.2, 8.9, 8.3% of pixel residuals beyond 3 sigma).
+    # Each file's own fit chose Geman-McClure (asymptotic variance, Huber / Geman-McClure: 0020 1.36 / 0.79,
+    # 0022 1.50 / 0.77, 0027 1.49 / 0.75, 03 1.44 / 0.77), with its settings (bench.calibrate.KERNEL_SETTINGS).
     "real": RunConfig(noise=NoiseModel(process_noise=(0.057, 0.0245, 0.0205, 1.35e-4, 1.15e-4, 1.07e-4), pixel_sigma=0.64),
-                      isam2=ISAM2Config(robust_kernel="geman-mcclure")),
+                      isam2=ISAM2Config(robust_kernel="geman-mcclure", relinearize_skip=1)),
     # The course write-ups' values: landmark prior 5e-3 I, pose prior 1e-3 I, pixel variance 100,
     # process noise diag(0.1, 0.01, 0.01, 1e-5, 1e-5, 1e-4) per 0.1 s step.
     "course": RunConfig(

@@ -214,3 +214,12 @@ def test_bench_calibrate_applies_the_kernel_the_fit_chose(variance, kernel):
         assert result.robust_kernel == kernel
         expected = cfg.isam2 if kernel is None else dataclasses.replace(cfg.isam2, **bench_calibrate.KERNEL_SETTINGS[kernel])
         assert applied.isam2 == expected
+
+
+def test_the_real_preset_runs_its_kernel_with_that_kernels_settings():
+    import dataclasses
+
+    from vislam.bench import calibrate as bench_calibrate, config
+
+    real = config.PRESETS["real"].isam2
+    assert real == dataclasses.replace(config.ISAM2Config(), **bench_calibrate.KERNEL_SETTINGS[real.robust_kernel])
