@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 from pathlib import Path
 
@@ -16,8 +17,10 @@ from vislam.core.estimation import NoiseModel
 from vislam.smoothers.calibration import COMPONENTS, GAUSSIAN_TAIL, TAIL, Calibration, CalibrationConfig, calibrate
 
 
-def settings(window: int | None = None, velocity_bias: bool = True) -> CalibrationConfig:
-    changes = {"fit_velocity_bias": velocity_bias}
+def settings(cfg: RunConfig, window: int | None = None, velocity_bias: bool = True) -> CalibrationConfig:
+    """The fit's settings for a run of ``cfg``: the kernel choice looks inside its reprojection floor."""
+    floor = cfg.isam2.reprojection_floor_px if cfg.isam2.reprojection_probability is not None else math.inf
+    changes = {"fit_velocity_bias": velocity_bias, "gate_px": floor}
     if window is not None:
         changes["window"] = window
     try:

@@ -260,7 +260,7 @@ def cmd_calibrate(args) -> int:
     if args.truth is not None:
         raise UsageError("calibrate fits from the data alone: --truth is not used here")
     loaded = [runner.load_selected(spec, selection(args), find_truth=False) for spec in args.data]
-    result = calibrate.fit(loaded, cfg.noise, calibrate.settings(args.window, args.velocity_bias))
+    result = calibrate.fit(loaded, cfg.noise, calibrate.settings(cfg, args.window, args.velocity_bias))
     calibrate.write_toml(args.out, result, [d.name for d in loaded])
     print(calibrate.describe(result))
     print(f"wrote {args.out} (use it with --config)")

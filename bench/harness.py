@@ -187,7 +187,7 @@ def bench(loaded: Sequence[Dataset], cfg: config_mod.RunConfig, out: Path, jobs:
     configs, fits = {name: cfg for name in by_name}, {}
     if calibrate_noise:
         for name, dataset in by_name.items():  # the noise of each dataset fitted from its own data
-            fits[name] = calibrate.fit([dataset], cfg.noise, calibrate.settings())
+            fits[name] = calibrate.fit([dataset], cfg.noise, calibrate.settings(cfg))
             configs[name] = calibrate.apply(cfg, fits[name])
             print(f"{name}: " + calibrate.describe(fits[name]).replace("\n", "\n  "))
     results = run_all(by_name, configs, jobs)

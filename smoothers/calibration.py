@@ -85,7 +85,7 @@ class CalibrationConfig:
     min_redundancy: float = 20.0  # per component; below it the value is kept and reported
     max_leverage: float = 0.95  # residual components with a larger leverage carry no information
     huber_k: float = 2.8  # on the whitened stereo residual, as the smoother's default
-    gate_px: float = 10.0  # the smoother's reprojection floor (ISAM2Config.reprojection_floor_px): the tail test's bound
+    gate_px: float = 10.0  # the smoother's reprojection floor (ISAM2Config.reprojection_floor_px): the kernel choice's bound
     fit_velocity_bias: bool = True
     lm_iterations: int = 30
 
@@ -321,7 +321,7 @@ class _Residuals:
     per_second: np.ndarray  # (n, 6) the same residuals in velocity units (bias estimate)
     pixel: np.ndarray  # (m,) whitened stereo residual components
     pixel_leverage: np.ndarray  # (m,)
-    pixel_unweighted: np.ndarray  # (m,) the same without the Huber weight (the tail test)
+    pixel_unweighted: np.ndarray  # (m,) the same without the Huber weight (the kernel choice)
 
     def redundancy(self) -> dict[str, float]:
         out = {c: float(np.sum(1 - self.between_leverage[:, a])) for a, c in enumerate(COMPONENTS[:6])}
