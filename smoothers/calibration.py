@@ -63,7 +63,6 @@ from vislam.smoothers.factors import L, X
 
 MAD_TO_SIGMA = 1.4826  # sigma of a Gaussian / its median absolute deviation
 _GAUGE_SIGMA = 1e-6  # the prior holding each window's first pose
-_STEREO_SIGMA_RATIOS = np.array([1.0, 1.0, 1.0 / math.sqrt(2.0)])  # (uL, uR, v) sigmas / pixel_sigma (factors.stereo_noise)
 _GTSAM_TO_OURS = np.array([3, 4, 5, 0, 1, 2])  # GTSAM row [dtheta; dp] -> our axis [dp; dtheta]
 COMPONENTS = ("q_px", "q_py", "q_pz", "q_rx", "q_ry", "q_rz", "pixel")
 TAIL = 3.0  # |t| of a pixel residual component counted in the reported tail share
@@ -379,7 +378,7 @@ def calibrate(datasets: list[Dataset], noise: NoiseModel = NoiseModel(), config:
         if identifiable["pixel"] and t_pixel.size:
             scale[6] = robust_scale(t_pixel)
         # the kernel choice sees what passes the smoother's reprojection floor: beyond it the gate rejects
-        pixel_error = np.abs(res.pixel_unweighted.reshape(-1, 3)) * pixel * _STEREO_SIGMA_RATIOS
+        pixel_error = np.abs(res.pixel_unweighted.reshape(-1, 3)) * pixel * factors.STEREO_SIGMA_RATIOS
         whole = (res.pixel_leverage.reshape(-1, 3) < config.max_leverage).all(axis=1)
         inside = np.repeat(whole & (pixel_error.max(axis=1) <= config.gate_px), 3)
         tail = res.pixel_unweighted[inside] / np.sqrt(1 - res.pixel_leverage[inside]) / scale[6]  # (3 n,), whole observations

@@ -90,11 +90,13 @@ def calibration(camera: StereoCamera) -> gtsam.Cal3_S2Stereo:
     return gtsam.Cal3_S2Stereo(camera.fsu, camera.fsv, 0.0, camera.cu, camera.cv, camera.baseline)
 
 
+STEREO_SIGMA_RATIOS = np.array([1.0, 1.0, 1.0 / np.sqrt(2.0)])  # (uL, uR, v) sigmas / pixel_sigma (module docstring)
+
+
 def stereo_noise(pixel_sigma: float, robust_k: float | None, kernel: str = "huber") -> gtsam.noiseModel.Base:
     """Sigmas ``(s, s, s/sqrt(2))`` on ``(uL, uR, v)``; the robust ``kernel`` (`ISAM2Config.robust_kernel`)
     with threshold ``robust_k`` on the whitened residual, unless ``robust_k`` is None."""
-    s = float(pixel_sigma)
-    base = gtsam.noiseModel.Diagonal.Sigmas(np.array([s, s, s / np.sqrt(2.0)]))
+    base = gtsam.noiseModel.Diagonal.Sigmas(float(pixel_sigma) * STEREO_SIGMA_RATIOS)
     if robust_k is None:
         return base
     return gtsam.noiseModel.Robust.Create(ROBUST_KERNELS[kernel].Create(float(robust_k)), base)
