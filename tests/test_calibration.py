@@ -11,10 +11,10 @@ from vislam.smoothers.calibration import (
     GAUSSIAN_TAIL,
     CalibrationConfig,
     _leverages,
-    calibrate,
-    robust_scale,
     asymptotic_variance,
+    calibrate,
     kernel_weights,
+    robust_scale,
     unweighted,
 )
 from vislam.smoothers.config import ROBUST_KERNELS
@@ -102,7 +102,7 @@ def test_the_kernel_with_the_smaller_asymptotic_variance_is_chosen(fault, kernel
     """Gaussian pixels: Huber (V ~ 1.00 against Geman-McClure's ~1.17, which down-weights inliers).
     The generator's outliers (uniform pixels, 2% of the observations) lie beyond the reprojection
     floor, where the gate rejects them: still Huber. The course tracker's lag with 10% of the frames
-    repeated (the course drives: 8-14%) makes errors of a few pixels inside the floor, where Huber's
+    repeated (the course drives: 8-15%) makes errors of a few pixels inside the floor, where Huber's
     constant pull costs: Geman-McClure (on the default drive, seeds 0-2, it takes iSAM2's ATE from
     8.7-11.9 m to 3.8-7.2 m). The margins (>= 0.1 in V) are several times the sampling error of V
     from ~10^4 residuals."""
