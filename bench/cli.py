@@ -103,13 +103,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, metavar="DIR", help="default results/<timestamp> (+ results/latest)")
     p.add_argument("--jobs", type=positive_int, default=1, metavar="N", help="runs in N parallel processes")
     p.add_argument("--calibrate", action="store_true",
-                   help="fit the [noise] section of each dataset from its own data first (as vislam calibrate)")
+                   help="fit the [noise] section (and iSAM2's kernel) of each dataset from its own data first (as vislam calibrate)")
     _config(p)
     _selection(p)
 
-    p = sub.add_parser("calibrate", help="fit the [noise] section (process noise, pixel sigma) from the data alone")
+    p = sub.add_parser("calibrate", help="fit the [noise] section (process noise, pixel sigma, velocity bias) and iSAM2's kernel from the data alone")
     p.add_argument("data", nargs="+", metavar="DATA", help="dataset files or built-in names (pooled into one fit)")
-    p.add_argument("--out", type=Path, required=True, metavar="FILE.toml", help="the fitted [noise] section, for --config")
+    p.add_argument("--out", type=Path, required=True, metavar="FILE.toml", help="the fitted [noise] section and [isam2] kernel, for --config")
     p.add_argument("--window", type=positive_int, default=None, metavar="N", help="frames per window solve")
     p.add_argument("--no-velocity-bias", dest="velocity_bias", action="store_false",
                    help="do not fit a constant bias of the body velocities (fitted by default)")
