@@ -106,6 +106,9 @@ def run(dataset: Dataset, backend: str, config: RunConfig, progress: bool | None
     else:
         estimate = estimator.result()
     runtime = time.perf_counter() - start
+    if len(estimate.world_T_imu) != dataset.num_frames:  # a failed frame left no pose: the outputs would not line up
+        raise RuntimeError(f"{dataset.name} {backend}: {failures} frame(s) failed and {len(estimate.world_T_imu)} poses "
+                           f"came back for {dataset.num_frames} frames")
     warn_if_gated(dataset.name, backend, estimate.stats)
     return RunResult(backend, estimate, seconds, runtime, peak_rss_mb(), failures, label=label or backend, frame_rss_mb=rss)
 

@@ -166,7 +166,9 @@ class ISAM2Smoother(GraphFrontEnd):
         the stereo factors of the frame being added (ledger index ``start`` on); else, when the
         failure comes from an update that added nothing (forced relinearisation, final updates,
         marginalisation), the landmarks seen in the newest frame. Degenerate landmarks go too. Only
-        when every attempt fails is the pose chain all that is kept (``last_resort_rebuilds``)."""
+        when every attempt fails is the pose chain all that is kept (``last_resort_rebuilds``). The
+        pose chain alone is determinate unless the fixed lag's marginal factors are not (they can
+        leave a landmark without information); then the window restarts (`_restart_window`)."""
         self.stats["recoveries"] += 1
         self._snapshot(new_values)
         for attempt in range(self.config.max_recovery_attempts):
@@ -188,6 +190,21 @@ class ISAM2Smoother(GraphFrontEnd):
         self.stats["last_resort_rebuilds"] += 1
         for lid in list(self._landmarks):
             self._drop_landmark(lid)
+        try:
+            self._rebuild()
+        except RuntimeError:
+            self._restart_window()
+
+    def _restart_window(self) -> None:
+        """Start the smoother again from the estimate of the window's first pose: the marginal factors
+        are dropped and that pose gets the prior frame 0 has (``window_restarts``). What the marginal
+        factors held about the past is lost; the pose chain from there is determinate."""
+        self.stats["window_restarts"] += 1
+        for i in self._ledger.live():
+            if isinstance(self._ledger.factor(i), gtsam.LinearContainerFactor):
+                self._ledger.remove(i)
+        first = self._lag.first_live_pose
+        self._ledger.add(factors.prior_factor(self._cache[X(first)], self.noise, first))
         self._rebuild()
 
     def _drop_frame_factors(self, start: int) -> bool:

@@ -8,6 +8,7 @@ import pytest
 from vislam.bench import config, metrics, runner
 from vislam.core.datasets import Observations, synthetic
 from vislam.filters.ekf import LINEARISATIONS
+from vislam.filters.prediction import DeadReckoning
 
 CFG = config.load()
 # the EKF under every linearisation, and the smoother
@@ -129,3 +130,18 @@ def test_a_too_tight_noise_model_is_reported(caplog):
     with caplog.at_level("WARNING", logger="vislam"):
         runner.run(ds, "ekf", CFG)
     assert "too tight" not in caplog.text
+
+
+def test_a_frame_that_fails_without_a_pose_stops_the_run_clearly(monkeypatch):
+    """The runner's last line of defence goes on after a frame that raised; if that frame left no pose,
+    every later pose would be scored against the wrong frame, so the run stops with what happened."""
+    class FailsAtFrame3(DeadReckoning):
+        def process(self, frame):
+            if frame.k == 3:
+                raise np.linalg.LinAlgError("singular")
+            super().process(frame)
+
+    ds = drive(frames=10)
+    monkeypatch.setitem(runner.BACKENDS, "deadreckon", lambda d, cfg: FailsAtFrame3(d.initial_world_T_imu, cfg.noise))
+    with pytest.raises(RuntimeError, match="1 frame\\(s\\) failed and 9 poses came back for 10 frames"):
+        runner.run(ds, "deadreckon", CFG)

@@ -271,6 +271,43 @@ def test_a_failed_update_that_added_nothing_drops_little(tiny_drive, where):
     assert est.stats["dropped_landmarks"] == 0 and est.stats["landmarks"] == est.stats["landmarks_added"]
 
 
+def _process_with_an_uninformative_marginal(d, config, fail_at):
+    """Run ``d`` through a fixed-lag smoother; before frame ``fail_at`` its marginal factors leave a
+    landmark without information (as when a recovery drops the stereo factors of a landmark the marginal
+    holds: GTSAM's Cholesky then finds the system indeterminate), and that frame's update fails."""
+    sm = ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), config)
+    for frame in frames(d):
+        if frame.k == fail_at:
+            assert sm.stats["marginalizations"] > 0
+            bare = factors.L(10**6)
+            sm._cache[bare] = np.zeros(3)
+            sm._ledger.add(gtsam.LinearContainerFactor(gtsam.JacobianFactor(bare, np.zeros((3, 3)), np.zeros(3),
+                                                                            gtsam.noiseModel.Unit.Create(3)),
+                                                       factors.values_at(sm._cache, [bare])))
+            sm.isam = _FailsOnce(sm.isam)
+        sm.process(frame)
+    return sm
+
+
+def test_the_last_resort_restarts_a_fixed_lag_window_whose_marginals_are_indeterminate(tiny_drive, monkeypatch):
+    """A failed update whose rebuilds all fail, even of the pose chain alone, restarts the window from
+    its first pose's estimate instead of raising out of the frame (which left the frame, and every later
+    one, without a pose: 86 frames of 0027.npz in a fixed-lag run). The run goes on and maps again."""
+    d = tiny_drive
+    config = ISAM2Config(fixed_lag=10, marginalize_every=5)
+    sm = _process_with_an_uninformative_marginal(d, config, fail_at=21)
+    est = sm.result()
+    assert est.stats["last_resort_rebuilds"] == est.stats["window_restarts"] == 1
+    assert est.world_T_imu.shape[0] == d.num_frames and np.all(np.isfinite(est.world_T_imu))
+    assert est.stats["landmarks_added"] > est.stats["dropped_landmarks"]  # new landmarks after the restart
+    dead = _run(DeadReckoning(d.initial_world_T_imu, NoiseModel()), d).result()
+    assert _ate(est.world_T_imu, d.gt_world_T_imu) < _ate(dead.world_T_imu, d.gt_world_T_imu)
+    # Without the restart the last resort raises out of the frame.
+    monkeypatch.setattr(ISAM2Smoother, "_restart_window", ISAM2Smoother._rebuild)
+    with pytest.raises(RuntimeError):
+        _process_with_an_uninformative_marginal(d, config, fail_at=21)
+
+
 def test_a_failed_marginal_covariance_is_counted(tiny_drive):
     d = tiny_drive
     sm = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config()), d)
