@@ -5,7 +5,9 @@ The smoother never aborts: GTSAM raises ``RuntimeError`` for indeterminate syste
 ``throwCheirality``, for points behind the camera), and a failed ``update`` leaves the ISAM2 object
 unusable. On an exception the smoother drops the landmark GTSAM names (or, when it names none, this
 frame's new stereo factors), rebuilds a fresh ISAM2 from the accumulated factors and the last
-estimate, and counts everything in ``Estimate.stats``.
+estimate, and counts everything in ``Estimate.stats``. The last resort keeps the pose chain only, and
+if the fixed lag's marginal factors make even that indeterminate, restarts the window from its first
+pose's estimate: every frame gets a pose.
 """
 
 from __future__ import annotations
