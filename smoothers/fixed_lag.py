@@ -1,8 +1,8 @@
 """Bounded memory for the iSAM2 smoother (``ISAM2Config.fixed_lag``).
 
 Every ``marginalize_every`` frames, poses older than the lag and the landmarks last seen before it
-are marginalised exactly, at the current linearisation point, into ``LinearContainerFactor``s on the
-remaining variables, and iSAM2 is rebuilt over the window. Their last estimates are kept for the
+are marginalised at the current linearisation point on iSAM2's Bayes tree
+(`vislam.smoothers.isam2.ISAM2Smoother._marginalize`). Their last estimates are kept for the
 smoothed outputs. A landmark seen again after it left becomes a new variable (the front end's), so
 every accepted observation is used and the window holds only what was seen within the lag: the cost
 per frame stays flat however often a drive comes back to old landmarks.
@@ -13,7 +13,6 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from vislam.smoothers import factors
 from vislam.smoothers.factors import L, X
 
 
@@ -48,21 +47,3 @@ class FixedLag:
         """``world_T_imu`` of frames ``0 .. num_poses - 1``: frozen, or from ``estimate``."""
         return np.array([self.poses[j] if j in self.poses else estimate.atPose3(X(j)).matrix()
                          for j in range(num_poses)])
-
-
-def marginal_factors(leaving: list[gtsam.NonlinearFactor], drop: set[int],
-                     estimates: dict[int, np.ndarray]) -> list[gtsam.LinearContainerFactor]:
-    """The marginal of the ``leaving`` factors on their variables outside ``drop``: the graph linearised at
-    ``estimates``, ``drop`` eliminated (Schur complement), one ``LinearContainerFactor`` per remaining
-    Gaussian factor. Raises ``RuntimeError`` when the elimination fails."""
-    graph = gtsam.NonlinearFactorGraph()
-    for f in leaving:
-        graph.add(f)
-    _, remaining = graph.linearize(factors.values_at(estimates, graph.keyVector())).eliminatePartialMultifrontal(
-        gtsam.KeyVector(sorted(drop)))
-    out = []
-    for i in range(remaining.size()):
-        factor = remaining.at(i)
-        if factor is not None and len(factor.keys()) > 0:
-            out.append(gtsam.LinearContainerFactor(factor, factors.values_at(estimates, factor.keys())))
-    return out

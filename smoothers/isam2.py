@@ -20,7 +20,7 @@ from vislam.core.camera import StereoCamera
 from vislam.core.estimation import Estimate, NoiseModel
 from vislam.smoothers import factors
 from vislam.smoothers.config import ISAM2Config
-from vislam.smoothers.fixed_lag import FixedLag, marginal_factors
+from vislam.smoothers.fixed_lag import FixedLag
 from vislam.smoothers.frontend import GraphFrontEnd
 from vislam.smoothers.factors import L, X
 from vislam.smoothers.ledger import FactorLedger
@@ -242,35 +242,53 @@ class ISAM2Smoother(GraphFrontEnd):
 
     # -- bounded memory --------------------------------------------------------------------
     def _marginalize(self, k: int) -> None:
-        """Marginalise the poses and landmarks leaving the window (`FixedLag.leaving`), then rebuild."""
+        """Marginalise the poses and landmarks leaving the window (`FixedLag.leaving`) on iSAM2's own Bayes
+        tree, as GTSAM's ``IncrementalFixedLagSmoother`` does: one update re-eliminates every clique with
+        the leaving keys ordered first (``constrainedKeys``), so that they are leaves, and
+        ``marginalizeLeaves`` replaces their factors by the marginal, a ``LinearContainerFactor`` at the
+        current linearisation point, which iSAM2 then keeps fixed for the variables it holds. Nothing
+        is relinearised: a rebuild at the current estimate instead takes a Gauss-Newton step from there
+        for the whole window, which moved 0027.npz's online pose by 0.8 m at its first marginalisation."""
         old_poses, old_lms = self._lag.leaving(k, self._landmarks)
         if not old_poses:
             return
-        self._snapshot(None)
-        drop = {X(j) for j in old_poses} | {L(lid) for lid in old_lms}
-        leaving = [i for i in self._ledger.live() if any(key in drop for key in self._ledger.factor(i).keys())]
+        drop = [X(j) for j in old_poses] + [L(lid) for lid in old_lms]
+        leaving = set(drop)
+        order, every = gtsam.KeyGroupMap(), gtsam.KeyList()
+        for key in self.isam.getLinearizationPoint().keys():
+            order.insert2(key, 0 if key in leaving else 1)
+            every.push_back(key)
+        p = gtsam.ISAM2UpdateParams()
+        p.constrainedKeys = order
+        p.extraReelimKeys = every
+        leaves = gtsam.KeyList()
+        for key in drop:
+            leaves.push_back(key)
         try:
-            marginals = marginal_factors([self._ledger.factor(i) for i in leaving], drop, self._cache)
-        except RuntimeError:
+            self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), p)
+            self._snapshot(None)
+            added, deleted = self.isam.marginalizeLeavesWithIndices(leaves)
+        except RuntimeError as exc:  # leave the window as it is this time; try again at the next marginalisation
             self.stats["failed_marginalizations"] += 1
-            return  # leave the window as it is this time; try again at the next marginalisation
+            self._recover(exc, k, self._ledger.next_index, None)
+            return
         self._lag.freeze(old_poses, old_lms, self._cache)
         for lid in old_lms:
             self._landmarks.pop(lid)
             self._marginalized.add(lid)
-        for i in leaving:
+        for i in deleted:
             self._ledger.remove(i)
-        for f in marginals:
-            self._ledger.add(f)
+        held = self.isam.getFactorsUnsafe()
+        for i in sorted(added):  # iSAM2 appends the marginal factors, as the ledger does
+            if i != self._ledger.next_index:
+                raise RuntimeError(f"factor ledger out of step with iSAM2: marginal factor {i}, ledger at {self._ledger.next_index}")
+            self._ledger.add(held.at(i))
         self.stats["marginalizations"] += 1
         self.stats["marginalized_poses"] += len(old_poses)
         self.stats["marginalized_landmarks"] += len(old_lms)
         for key in drop:
             self._cache.pop(key, None)
-        try:
-            self._rebuild()
-        except RuntimeError as exc:  # the window alone can be indeterminate: recover as for an update
-            self._recover(exc, k, self._ledger.next_index, None)
+        self._held = None
 
     # -- outputs ---------------------------------------------------------------------------
     def _final_updates(self) -> None:

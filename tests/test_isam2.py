@@ -351,6 +351,25 @@ def test_fixed_lag_bounds_the_graph(small_drive):
     assert est.landmark_ids.tolist() == full.landmark_ids.tolist()  # one estimate per landmark id
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_marginalisation_does_not_move_the_estimate(seed):
+    """The fixed lag marginalises on iSAM2's Bayes tree at the linearisation point, which leaves the
+    linearised system of the remaining variables as it was: the update after the first marginalisation
+    (frame 30 of a 30-frame lag) gives the full smoother's online pose to rounding. (A rebuild at the
+    current estimate, as before, relinearised the window and moved it by 1.3-4.0 mm on these seeds.)"""
+    d = synthetic.generate(synthetic.preset("small", seed=seed))
+    online = {}
+    for lag in (None, 30):
+        sm = ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config(fixed_lag=lag))
+        for frame in frames(d):
+            sm.process(frame)
+            if frame.k == 31:
+                break
+        online[lag] = sm._online[31]
+        assert sm.stats["marginalizations"] == (0 if lag is None else 1)
+    np.testing.assert_allclose(online[30], online[None], atol=1e-6)
+
+
 UNUSED = ("gated_disparity_depth", "duplicate_observations", "behind_camera", "gated_reprojection",
           "sightings_before_initialisation", "ignored_dropped_landmark")
 
