@@ -246,7 +246,7 @@ class ISAM2Smoother(GraphFrontEnd):
         tree, as GTSAM's ``IncrementalFixedLagSmoother`` does: one update re-eliminates every clique with
         the leaving keys ordered first (``constrainedKeys``), so that they are leaves, and
         ``marginalizeLeaves`` replaces their factors by the marginal, a ``LinearContainerFactor`` at the
-        current linearisation point, which iSAM2 then keeps fixed for the variables it holds. Nothing
+        current linearisation point; iSAM2 keeps the linearisation points of its variables fixed. Nothing
         is relinearised: a rebuild at the current estimate instead takes a Gauss-Newton step from there
         for the whole window, which moved 0027.npz's online pose by 0.8 m at its first marginalisation."""
         old_poses, old_lms = self._lag.leaving(k, self._landmarks)
@@ -272,6 +272,10 @@ class ISAM2Smoother(GraphFrontEnd):
             self.stats["failed_marginalizations"] += 1
             self._recover(exc, k, self._ledger.next_index, None)
             return
+        added = sorted(added)
+        if added != list(range(self._ledger.next_index, self._ledger.next_index + len(added))):
+            # iSAM2 appends the marginal factors, as the ledger does; anything else is a bug
+            raise RuntimeError(f"factor ledger out of step with iSAM2: marginal factors {added}, ledger at {self._ledger.next_index}")
         self._lag.freeze(old_poses, old_lms, self._cache)
         for lid in old_lms:
             self._landmarks.pop(lid)
@@ -279,9 +283,7 @@ class ISAM2Smoother(GraphFrontEnd):
         for i in deleted:
             self._ledger.remove(i)
         held = self.isam.getFactorsUnsafe()
-        for i in sorted(added):  # iSAM2 appends the marginal factors, as the ledger does
-            if i != self._ledger.next_index:
-                raise RuntimeError(f"factor ledger out of step with iSAM2: marginal factor {i}, ledger at {self._ledger.next_index}")
+        for i in added:
             self._ledger.add(held.at(i))
         self.stats["marginalizations"] += 1
         self.stats["marginalized_poses"] += len(old_poses)
