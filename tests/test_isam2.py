@@ -370,6 +370,18 @@ def test_a_marginalisation_does_not_move_the_estimate(seed):
     np.testing.assert_allclose(online[30], online[None], atol=1e-6)
 
 
+def test_the_ledger_holds_the_factors_isam2_holds_after_marginalisations(tiny_drive):
+    """A recovery rebuilds from the ledger, so after marginalisations it must list iSAM2's factors:
+    the marginals added, the marginalised variables' factors gone."""
+    d = tiny_drive
+    sm = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config(fixed_lag=10, marginalize_every=5)), d)
+    held = sm.isam.getFactorsUnsafe()
+    in_isam2 = [tuple(held.at(i).keys()) for i in range(held.size()) if held.exists(i)]
+    assert sm.stats["marginalizations"] >= 5
+    assert [tuple(f.keys()) for f in sm._ledger.factors()] == in_isam2
+    assert any(isinstance(f, gtsam.LinearContainerFactor) for f in sm._ledger.factors())
+
+
 UNUSED = ("gated_disparity_depth", "duplicate_observations", "behind_camera", "gated_reprojection",
           "sightings_before_initialisation", "ignored_dropped_landmark")
 
