@@ -4,7 +4,9 @@
 
 Each run is a fresh subprocess so that its peak RSS is its own. Prints one JSON line per run and a
 summary table: wall time, per-frame update median/p95/max, peak RSS, RSS growth per frame, counters,
-and ATE (translation RMSE in the truth's world frame, no alignment) against dead reckoning.
+and ATE (translation RMSE in the truth's world frame, no alignment) against dead reckoning, and the
+online estimate's SE(3)-aligned ATE. ``--large`` adds the 10.npz-sized drive: the fixed lag, then full
+smoothing, stopped after 30 minutes.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from vislam.core.estimation import NoiseModel, frames
 from vislam.filters.prediction import DeadReckoning
 from vislam.smoothers.config import ISAM2Config
 from vislam.smoothers.isam2 import ISAM2Smoother
-from vislam.bench import runner
+from vislam.bench import metrics, runner
 
 spec = json.loads({spec!r})
 if spec["data"].startswith("synthetic:"):
@@ -64,14 +66,19 @@ if d.gt_world_T_imu is not None:
     ate = lambda P: float(np.sqrt(np.mean(np.sum((P[d.gt_frames, :3, 3] - d.gt_world_T_imu[:, :3, 3]) ** 2, 1))))
     a_dr = ate(dr.result().world_T_imu)
     out.update(ate_dr=round(a_dr, 4), ate_online=round(ate(est.world_T_imu), 4), ate_smoothed=round(ate(est.smoothed_world_T_imu), 4),
+               ate_se3_online=round(metrics.ate(est.world_T_imu[d.gt_frames], d.gt_world_T_imu, "se3"), 4),
                ratio_online=round(ate(est.world_T_imu) / a_dr, 3), ratio_smoothed=round(ate(est.smoothed_world_T_imu) / a_dr, 3))
 print(json.dumps(out))
 """
 
 
-def run(spec: dict) -> dict:
+def run(spec: dict, timeout_s: float | None = None) -> dict:
+    """One run in a fresh subprocess; one that takes longer than ``timeout_s`` is stopped and reported."""
     code = _CHILD.format(spec=json.dumps(spec))
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    try:
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        return {"data": spec["data"], "config": spec.get("config", {}), "error": f"did not finish in {timeout_s:.0f} s"}
     if proc.returncode != 0:
         return {"data": spec["data"], "config": spec.get("config", {}), "error": proc.stderr.strip().splitlines()[-1:]}
     return json.loads(proc.stdout.strip().splitlines()[-1])
@@ -89,11 +96,11 @@ def main() -> None:
         for seed in seeds:
             specs.append({"data": f"synthetic:default:{seed}:{outliers}"})
             specs.append({"data": f"synthetic:default:{seed}:{outliers}", "noise": {"process_noise": inflated}})
-    if "--large" in sys.argv:  # the size of 10.npz: several minutes
-        specs.append({"data": "synthetic:large:0:0.0"})
-        specs.append({"data": "synthetic:large:0:0.0", "config": {"fixed_lag": 100}})  # ~85 s, flat per-frame time
+    if "--large" in sys.argv:  # the size of 10.npz
+        specs.append({"data": "synthetic:large:0:0.0", "config": {"fixed_lag": 100}})  # ~2 min, flat per-frame time
+        specs.append({"data": "synthetic:large:0:0.0", "timeout_s": 1800})  # full smoothing: stopped after 30 min
     for spec in specs:
-        res = run(spec)
+        res = run({k: v for k, v in spec.items() if k != "timeout_s"}, spec.get("timeout_s"))
         res["noise"] = spec.get("noise", {})
         print(json.dumps(res), flush=True)
 
