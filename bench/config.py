@@ -36,7 +36,7 @@ PRESETS = {
     # Each file's own fit chose Geman-McClure (asymptotic variance, Huber / Geman-McClure: 0020 1.36 / 0.79,
     # 0022 1.50 / 0.77, 0027 1.49 / 0.75, 03 1.44 / 0.77), with its settings (bench.calibrate.KERNEL_SETTINGS).
     "real": RunConfig(noise=NoiseModel(process_noise=(0.057, 0.0245, 0.0205, 1.35e-4, 1.15e-4, 1.07e-4), pixel_sigma=0.64),
-                      isam2=ISAM2Config(robust_kernel="geman-mcclure", relinearize_skip=1)),
+                      isam2=ISAM2Config(robust_kernel="geman-mcclure", relinearize_skip=1, relinearize_threshold=0.02)),
     # The course write-ups' values: landmark prior 5e-3 I, pose prior 1e-3 I, pixel variance 100,
     # process noise diag(0.1, 0.01, 0.01, 1e-5, 1e-5, 1e-4) per 0.1 s step.
     "course": RunConfig(
