@@ -45,7 +45,7 @@ COUNTERS = (
     "recoveries",  # failed updates recovered by dropping factors and rebuilding
     "last_resort_rebuilds",  # recoveries that kept only the pose chain
     "window_restarts",  # fixed lag: last resorts whose marginal factors were indeterminate (see ISAM2Smoother._recover)
-    "failed_marginalizations",  # fixed lag: an elimination that failed (the window is kept as it is)
+    "failed_marginalizations",  # fixed lag: a marginalisation that failed (recovered; the window stays until the next)
     "failed_marginal_covariances",  # result(marginal_ids): a landmark whose covariance GTSAM could not give
     "rebuilds",  # fresh ISAM2 objects built (recoveries and marginalisations)
     "marginalizations",

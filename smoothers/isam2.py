@@ -254,10 +254,12 @@ class ISAM2Smoother(GraphFrontEnd):
             return
         drop = [X(j) for j in old_poses] + [L(lid) for lid in old_lms]
         leaving = set(drop)
-        order, every = gtsam.KeyGroupMap(), gtsam.KeyList()
+        order, every, kept = gtsam.KeyGroupMap(), gtsam.KeyList(), gtsam.KeyList()  # kept: the next held keys
         for key in self.isam.getLinearizationPoint().keys():
             order.insert2(key, 0 if key in leaving else 1)
             every.push_back(key)
+            if key not in leaving:
+                kept.push_back(key)
         p = gtsam.ISAM2UpdateParams()
         p.constrainedKeys = order
         p.extraReelimKeys = every
@@ -290,7 +292,7 @@ class ISAM2Smoother(GraphFrontEnd):
         self.stats["marginalized_landmarks"] += len(old_lms)
         for key in drop:
             self._cache.pop(key, None)
-        self._held = None
+        self._held = kept
 
     # -- outputs ---------------------------------------------------------------------------
     def _final_updates(self) -> None:
