@@ -55,7 +55,7 @@ def _coerce(name: str, value, current):
                 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
             raise ConfigError(f"config '{name}' must be a list of {len(current)} numbers")
         return tuple(float(v) for v in value)
-    if current is None:  # optional fields (e.g. fixed_lag) take what TOML gives
+    if current is None:  # optional fields (e.g. init_max_depth) take what TOML gives
         return value
     if kind is bool:
         if not isinstance(value, bool):

@@ -40,8 +40,10 @@ class ISAM2Config:
     # exceed the 1 px model; the robust kernel handles those, the gate is for gross errors.
     reprojection_floor_px: float = 10.0
     min_depth: float = 0.1  # m; an existing landmark must be this far in front of the predicted camera
-    fixed_lag: int | None = None  # frames kept in the smoother; None = keep everything (full smoothing)
-    marginalize_every: int = 10  # frames between marginalisations when fixed_lag is set
+    # Frames kept in the smoother (vislam.smoothers.fixed_lag): the cost per frame stays flat however long
+    # the drive. 0 = keep everything (full smoothing, what the consistency check compares against).
+    fixed_lag: int = 100
+    marginalize_every: int = 10  # frames between marginalisations (fixed_lag > 0)
     # When a landmark seen in this frame sits farther than this (m) from its linearisation point after
     # the update, relinearise at once (a second, forced update) instead of waiting for the skip: a
     # far landmark triangulated from one noisy disparity otherwise jumps by tens of metres on a stale
@@ -65,8 +67,9 @@ class ISAM2Config:
         every = self.online_covariance_every
         if every is not None and not (isinstance(every, int) and not isinstance(every, bool) and every >= 1):
             raise ValueError(f"online_covariance_every must be a whole number >= 1 or None, got {every!r}")
-        if self.fixed_lag is not None and not (isinstance(self.fixed_lag, int) and self.fixed_lag >= 2):
-            raise ValueError(f"fixed_lag must be at least 2 frames (or None), got {self.fixed_lag!r}")
+        lag = self.fixed_lag
+        if not (isinstance(lag, int) and not isinstance(lag, bool) and (lag == 0 or lag >= 2)):
+            raise ValueError(f"fixed_lag must be at least 2 frames (or 0: full smoothing), got {lag!r}")
         if self.robust_kernel not in ROBUST_KERNELS:
             raise ValueError(f"robust_kernel must be one of {', '.join(ROBUST_KERNELS)}, got {self.robust_kernel!r}")
         for name in ("robust_k", "relinearize_landmark_m"):

@@ -19,14 +19,15 @@ from vislam.smoothers.factors import L, X
 class FixedLag:
     """Which variables leave the window and when, and the last estimates of those that left."""
 
-    def __init__(self, lag: int | None, every: int):
+    def __init__(self, lag: int, every: int):
+        """``lag`` frames kept (0: every frame, full smoothing), marginalised every ``every`` frames."""
         self.lag, self.every = lag, every
         self.first_live_pose = 0
         self.poses: dict[int, np.ndarray] = {}  # pose index -> its last world_T_imu
         self.landmarks: dict[int, np.ndarray] = {}  # landmark id -> its last point
 
     def due(self, k: int) -> bool:
-        return self.lag is not None and k >= self.lag and k % self.every == 0
+        return self.lag > 0 and k >= self.lag and k % self.every == 0
 
     def leaving(self, k: int, landmarks: dict[int, int]) -> tuple[range, list[int]]:
         """The poses before ``k - lag + 1`` still live, and the live ``landmarks`` (variable -> frame of

@@ -1,5 +1,6 @@
 """GTSAM iSAM2 smoother over the EKF's landmarks: one ``update`` per frame of the shared graph
-(:mod:`vislam.smoothers.frontend`), with an optional fixed lag (:mod:`vislam.smoothers.fixed_lag`).
+(:mod:`vislam.smoothers.frontend`), over a fixed lag (:mod:`vislam.smoothers.fixed_lag`; ``fixed_lag = 0``
+keeps every frame).
 
 The smoother never aborts: GTSAM raises ``RuntimeError`` for indeterminate systems (and, with
 ``throwCheirality``, for points behind the camera), and a failed ``update`` leaves the ISAM2 object

@@ -339,7 +339,7 @@ def test_fixed_lag_bounds_the_graph(small_drive):
     d = small_drive
     lag = ISAM2Config(fixed_lag=20, marginalize_every=5)
     est = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), lag), d).result(marginal_ids=[0])
-    full = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config()), d).result()
+    full = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config(fixed_lag=0)), d).result()
     live = np.asarray(est.per_frame["live_factors"])
     assert est.stats["marginalizations"] > 0 and est.stats["marginalized_poses"] >= d.num_frames - 20 - 5
     assert live[-1] < 0.5 * np.asarray(full.per_frame["live_factors"])[-1]
@@ -359,15 +359,15 @@ def test_a_marginalisation_does_not_move_the_estimate(seed):
     current estimate, as before, relinearised the window and moved it by 1.3-4.0 mm on these seeds.)"""
     d = synthetic.generate(synthetic.preset("small", seed=seed))
     online = {}
-    for lag in (None, 30):
+    for lag in (0, 30):
         sm = ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config(fixed_lag=lag))
         for frame in frames(d):
             sm.process(frame)
             if frame.k == 31:
                 break
         online[lag] = sm._online[31]
-        assert sm.stats["marginalizations"] == (0 if lag is None else 1)
-    np.testing.assert_allclose(online[30], online[None], atol=1e-6)
+        assert sm.stats["marginalizations"] == (0 if lag == 0 else 1)
+    np.testing.assert_allclose(online[30], online[0], atol=1e-6)
 
 
 def test_the_ledger_holds_the_factors_isam2_holds_after_marginalisations(tiny_drive):
@@ -386,7 +386,7 @@ UNUSED = ("gated_disparity_depth", "duplicate_observations", "behind_camera", "g
           "sightings_before_initialisation", "ignored_dropped_landmark")
 
 
-@pytest.mark.parametrize("lag", [None, 20])
+@pytest.mark.parametrize("lag", [0, 20])
 def test_every_observation_is_used_or_counted(small_drive, lag):
     """Accounting: each observation is a stereo factor or counted by the gate that refused it. The small
     drive sees 51 landmarks again after gaps of 4-91 frames; with a lag of 20 those beyond the window
@@ -396,7 +396,7 @@ def test_every_observation_is_used_or_counted(small_drive, lag):
     s = est.stats
     assert s["observations"] == d.observations.count == s["factors_added"] + sum(s[name] for name in UNUSED)
     assert s["ignored_dropped_landmark"] == 0
-    assert (s["landmarks_reinitialised"] > 0) == (lag is not None)
+    assert (s["landmarks_reinitialised"] > 0) == (lag > 0)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -408,8 +408,8 @@ def test_fixed_lag_online_estimate_is_within_ten_percent_of_full_smoothing(seed)
     seed 0 loses 12%, with 25 landmarks back as new variables)."""
     d = synthetic.generate(synthetic.preset("small", seed=seed))
     online = {lag: _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config(fixed_lag=lag)), d)
-              .result().world_T_imu for lag in (None, 60)}
-    assert _ate(online[60], d.gt_world_T_imu) <= 1.1 * _ate(online[None], d.gt_world_T_imu)
+              .result().world_T_imu for lag in (0, 60)}
+    assert _ate(online[60], d.gt_world_T_imu) <= 1.1 * _ate(online[0], d.gt_world_T_imu)
 
 
 def test_duplicates_and_delayed_initialisation_match_the_ekf():
@@ -445,13 +445,16 @@ def test_duplicates_and_delayed_initialisation_match_the_ekf():
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_default_config_is_within_ten_percent_of_the_batch_optimum(seed):
-    """The default iSAM2 (relinearisation threshold 0.1, skip 10, two final forced updates) against LM
-    run to convergence on its own graph: the smoothed trajectory's ATE within 10% of the optimum's, the
-    accuracy a bench user would lose by not using batch (seeds 0-2 of the small drive)."""
+    """The default iSAM2 (relinearisation threshold 0.1, skip 10, two final forced updates, a lag of 100
+    frames, so the small drive's first 20 poses are marginalised) against LM run to convergence on the
+    whole drive's graph: the smoothed trajectory's ATE within 10% of the optimum's, the accuracy a bench
+    user would lose by not using batch (seeds 0-2 of the small drive)."""
     d = synthetic.generate(synthetic.preset("small", seed=seed))
-    sm = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config()), d)
-    est = sm.result()
-    batch = factors.solve_batch(sm.graph(), sm.values(), "lm")
+    est = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config()), d).result()
+    assert est.stats["marginalized_poses"] > 0
+    full = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config(fixed_lag=0)), d)
+    full.result()
+    batch = factors.solve_batch(full.graph(), full.values(), "lm")
     optimum = np.array([batch.atPose3(factors.X(k)).matrix() for k in range(d.num_frames)])
     assert _ate(est.smoothed_world_T_imu, d.gt_world_T_imu) <= 1.1 * _ate(optimum, d.gt_world_T_imu)
 
