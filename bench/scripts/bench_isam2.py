@@ -5,8 +5,9 @@
 Each run is a fresh subprocess so that its peak RSS is its own. Prints one JSON line per run and a
 summary table: wall time, per-frame update median/p95/max, peak RSS, RSS growth per frame, counters,
 and ATE (translation RMSE in the truth's world frame, no alignment) against dead reckoning, and the
-online estimate's SE(3)-aligned ATE. ``--large`` adds the 10.npz-sized drive: the fixed lag, then full
-smoothing, stopped after 30 minutes.
+online estimate's SE(3)-aligned ATE. Each file and drive runs with the default fixed lag; 03.npz also
+with full smoothing. ``--large`` adds the 10.npz-sized drive: the default, then full smoothing, stopped
+after 30 minutes.
 """
 
 from __future__ import annotations
@@ -89,7 +90,7 @@ def main() -> None:
     specs = []
     for f in sorted(DATA.glob("*.npz")):
         specs.append({"data": str(f)})
-    specs.append({"data": str(DATA / "03.npz"), "config": {"fixed_lag": 100}})
+    specs.append({"data": str(DATA / "03.npz"), "config": {"fixed_lag": 0}})
     seeds = range(2) if quick else range(5)
     inflated = [10 * x for x in (9e-4, 1e-4, 1e-4, 2.5e-7, 2.5e-7, 2.5e-7)]
     for outliers in ("0.0", "0.03"):
@@ -97,8 +98,8 @@ def main() -> None:
             specs.append({"data": f"synthetic:default:{seed}:{outliers}"})
             specs.append({"data": f"synthetic:default:{seed}:{outliers}", "noise": {"process_noise": inflated}})
     if "--large" in sys.argv:  # the size of 10.npz
-        specs.append({"data": "synthetic:large:0:0.0", "config": {"fixed_lag": 100}})  # ~2 min, flat per-frame time
-        specs.append({"data": "synthetic:large:0:0.0", "timeout_s": 1800})  # full smoothing: stopped after 30 min
+        specs.append({"data": "synthetic:large:0:0.0"})  # ~2 min, flat per-frame time
+        specs.append({"data": "synthetic:large:0:0.0", "config": {"fixed_lag": 0}, "timeout_s": 1800})  # stopped after 30 min
     for spec in specs:
         res = run({k: v for k, v in spec.items() if k != "timeout_s"}, spec.get("timeout_s"))
         res["noise"] = spec.get("noise", {})
