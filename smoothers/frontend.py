@@ -47,7 +47,7 @@ COUNTERS = (
     "window_restarts",  # fixed lag: last resorts whose marginal factors were indeterminate (see ISAM2Smoother._recover)
     "failed_marginalizations",  # fixed lag: a marginalisation that failed (recovered; the window stays until the next)
     "failed_marginal_covariances",  # result(marginal_ids): a landmark whose covariance GTSAM could not give
-    "rebuilds",  # fresh ISAM2 objects built (recoveries and marginalisations)
+    "rebuilds",  # fresh ISAM2 objects built (recoveries; a marginalisation works on the live one)
     "marginalizations",
     "marginalized_poses",
     "marginalized_landmarks",
