@@ -121,7 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("data", nargs="?", default="synthetic", metavar="DATA",
                    help="a dataset file or built-in name (default synthetic); with --runs, synthetic or synthetic-small")
     p.add_argument("--runs", type=positive_int, default=None, metavar="N", help="Monte Carlo over N seeds (every linearisation)")
-    _workers(p, "the Monte Carlo's seeds")
+    _workers(p, "Monte Carlo's seeds")
     p.add_argument("--landmark-range", type=float, default=None, metavar="M",
                    help="landmarks are seen up to M m (default 60, the built-in drive's)")
     p.add_argument("--out", type=Path, default=Path("results/consistency"), metavar="DIR")
