@@ -193,7 +193,7 @@ def monte_carlo(cfg, runs: int, jobs: int = 1, frames: int | None = None, varian
     lo, hi = chi2.mean_bounds(6, runs)
     out = {"runs": runs, "bounds": (lo, hi), "t": t - t[0], "anees": {}, "summary": {},
            "landmark_range_m": float(_default_range() if landmark_range is None else landmark_range),
-           "init_max_depth_m": cfg.noise.init_max_depth}
+           "init_max_depth_m": cfg.noise.init_max_depth, "init_sightings": cfg.noise.init_sightings}
     for name in variants:
         anees = np.mean([d2[seed, name] for seed in range(runs)], axis=0)
         out["anees"][name] = anees
@@ -211,6 +211,8 @@ def _default_range() -> float:
 def setup_text(mc: dict) -> str:
     """One sentence: what the Monte Carlo ran."""
     init = "" if mc["init_max_depth_m"] is None else f", landmarks initialised within {mc['init_max_depth_m']:g} m"
+    if mc.get("init_sightings", 1) > 1:
+        init += f", landmarks initialised at sighting {mc['init_sightings']} from the Gauss-Newton point of all of them"
     return (f"{mc['runs']} seeds of the synthetic drive with noise matched to the noise model (no bias), landmarks "
             f"seen up to {mc['landmark_range_m']:g} m{init}. Pose NEES (6 dof) averaged over runs; two-sided 95% "
             f"bounds [{mc['bounds'][0]:.2f}, {mc['bounds'][1]:.2f}].")
@@ -237,7 +239,8 @@ def write_report(out, mc: dict, cfg) -> None:
     plt.close(fig)
     files.write_json(out / "consistency.json", {"runs": mc["runs"], "bounds": [lo, hi], "summary": mc["summary"],
                                                 "landmark_range_m": mc["landmark_range_m"],
-                                                "init_max_depth_m": mc["init_max_depth_m"], "t": mc["t"], "anees": mc["anees"]})
+                                                "init_max_depth_m": mc["init_max_depth_m"], "init_sightings": mc["init_sightings"],
+                                                "t": mc["t"], "anees": mc["anees"]})
     (out / "config.toml").write_text(config.to_toml(cfg))
     header = "| EKF linearisation | mean ANEES | final ANEES | time in bounds |\n|---|---|---|---|\n"
     rows = "".join(f"| {name} | {s['anees_mean']:.2f} | {s['anees_final']:.2f} | {100 * s['fraction_in_bounds']:.0f}% |\n"

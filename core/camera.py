@@ -145,6 +145,32 @@ class StereoCamera:
             cov = cov + Hx @ pose_cov @ np.swapaxes(Hx, -1, -2)
         return m_world, cov, Hx
 
+    def triangulate_views(self, world_T_imus: np.ndarray, z: np.ndarray, m0: np.ndarray, iterations: int = 10) -> np.ndarray:
+        """Gauss-Newton point (3,) of one landmark from its sightings ``z`` (n, 4) at poses (n, 4, 4), from ``m0``.
+
+        Minimises ``sum_j |z_j - project(T_j, m)|^2`` (iid pixel noise, the smoother's cost for one point
+        with the poses held): ``m <- m + (sum_j H_j^T H_j)^-1 sum_j H_j^T r_j``, ``H_j = dz/dm_world``
+        (:meth:`jacobians`). Returns ``m0`` if the normal equations are singular or an iterate leaves
+        the front of a camera.
+        """
+        m = np.asarray(m0, dtype=float).copy()
+        for _ in range(iterations):
+            A, b = np.zeros((3, 3)), np.zeros(3)
+            for world_T_imu, zj in zip(world_T_imus, np.atleast_2d(z)):
+                if self.world_to_camera(world_T_imu, m)[2] <= 0:
+                    return np.asarray(m0, dtype=float).copy()
+                z_hat, _, H = self.jacobians(world_T_imu, m[None])
+                A += H[0].T @ H[0]
+                b += H[0].T @ (zj - z_hat[0])
+            try:
+                step = np.linalg.solve(A, b)
+            except np.linalg.LinAlgError:
+                return np.asarray(m0, dtype=float).copy()
+            m += step
+            if np.linalg.norm(step) <= 1e-9 * (1.0 + np.linalg.norm(m)):
+                break
+        return m
+
     def depth(self, z: np.ndarray) -> np.ndarray:
         """Triangulated depth ``fsu b / (uL - uR)`` [m]; ``inf`` where the disparity is not positive."""
         d = self.disparity(z)

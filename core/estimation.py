@@ -12,7 +12,7 @@ from typing import Iterator, Protocol
 
 import numpy as np
 
-from vislam.core import se3
+from vislam.core import chi2, se3
 from vislam.core.datasets.base import Dataset
 
 
@@ -63,6 +63,7 @@ class NoiseModel:
     min_disparity: float = 0.5  # px; observations at or below are never used
     max_depth: float = 120.0  # m; farther triangulations are never used
     init_max_depth: float | None = None  # m; see `DelayedInitialisation` (None: initialise at the first sighting)
+    init_sightings: int = 1  # a landmark enters at its n-th valid sighting, placed by all n; see `DelayedInitialisation`
     velocity_bias: tuple[float, ...] = (0.0,) * 6  # [v; w] subtracted from the measured body velocities
 
     def __post_init__(self):
@@ -79,6 +80,11 @@ class NoiseModel:
         d = self.init_max_depth
         if d is not None and (isinstance(d, bool) or not isinstance(d, numbers.Real) or not d > 0):
             raise ValueError(f"init_max_depth must be a number > 0 m or None, got {d!r}")
+        n = self.init_sightings
+        if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 1:
+            raise ValueError(f"init_sightings must be an integer >= 1, got {n!r}")
+        if n > 1 and d is not None:
+            raise ValueError("init_sightings > 1 and init_max_depth are two rules for the same choice: set one")
 
     def corrected(self, u: np.ndarray) -> np.ndarray:
         """The measured body velocity ``u = [v; w]`` less the fitted ``velocity_bias`` (what every backend integrates)."""
@@ -101,27 +107,54 @@ def repeated_rows(ids: np.ndarray, ok: np.ndarray) -> np.ndarray:
     return repeat
 
 
+FIT_PROBABILITY = 0.999  # DelayedInitialisation: the held sightings' fit test, at the EKF's default outlier test
+
+
 class DelayedInitialisation:
-    """Which first sightings may initialise their landmark, under ``NoiseModel.init_max_depth``.
+    """When a landmark enters the state, and from which pixels it is triangulated: the rule of
+    ``NoiseModel.init_max_depth`` or of ``NoiseModel.init_sightings`` (both backends apply it to the
+    same sightings: valid, one per landmark and frame).
 
     A stereo triangulation far away is far from Gaussian (depth ``fsu b / d`` with 1 px of disparity
-    noise is ~16% off at 60 m), and a filter linearises at it. Initialising only sightings that pass
-    a depth test would bias the first estimate: the sighting picked is the one whose disparity noise
-    made the point look nearer. So a landmark becomes *eligible* at a valid sighting triangulated
-    within ``init_max_depth`` and is initialised from its next valid sighting, whose noise is
-    independent of that choice; the sightings before are not used. Both backends apply the rule to
-    the same sightings (valid, one per landmark and frame); the EKF also calls :meth:`forget` for a landmark it
-    retires, so that a re-initialisation waits for a near sighting again.
+    noise is ~16% off at 60 m), and a filter linearises at it.
+
+    - ``init_max_depth``: initialising only sightings that pass a depth test would bias the first
+      estimate, since the sighting picked is the one whose disparity noise made the point look nearer.
+      So a landmark becomes *eligible* at a valid sighting triangulated within ``init_max_depth`` and is
+      initialised from its next valid sighting, whose noise is independent of that choice; the
+      sightings before are not used.
+    - ``init_sightings = n > 1``: the landmark is held until its n-th valid sighting and then starts at
+      the Gauss-Newton point of all n (:meth:`StereoCamera.triangulate_views`, each earlier sighting at
+      the backend's estimate of its pose). Only the n-th sighting's information enters: the EKF
+      linearises its triangulation covariance at that point (:meth:`initial_pixels`), and the smoother
+      adds the n-th sighting's factor with that point as the initial estimate. The earlier sightings
+      place the landmark and are otherwise discarded, so the stated covariance leaves their information
+      out. A linearisation point whose error is not the current pixels' keeps the depth information
+      ``~ d^4`` from being largest where the noise made the point look nearer (README, Monte Carlo).
+
+    The EKF also calls :meth:`forget` for a landmark it retires, so that a re-initialisation waits again.
     """
 
-    def __init__(self, camera, init_max_depth: float | None):
-        self.camera, self.init_max_depth = camera, init_max_depth
+    def __init__(self, camera, noise: NoiseModel):
+        self.camera, self.init_max_depth, self.init_sightings = camera, noise.init_max_depth, noise.init_sightings
+        self.pixel_var = float(noise.pixel_sigma) ** 2
         self._eligible = np.zeros(0, dtype=bool)  # by landmark id
+        self._held: dict[int, list[tuple[int, np.ndarray]]] = {}  # id -> earlier sightings (frame, pixels)
 
-    def ready(self, ids: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """For valid sightings ``z`` (n, 4) of distinct landmarks ``ids`` (n,) not in the state: may each
-        initialise now? Call once per sighting: the near ones make their landmark eligible from the next."""
+    def ready(self, ids: np.ndarray, z: np.ndarray, k: int | None = None) -> np.ndarray:
+        """For valid sightings ``z`` (n, 4) of distinct landmarks ``ids`` (n,) not in the state, in frame
+        ``k`` (needed with ``init_sightings > 1``): may each initialise now? Call once per sighting."""
         ids = np.asarray(ids, dtype=np.int64)
+        if self.init_sightings > 1:
+            if k is None:
+                raise ValueError("init_sightings > 1 needs the frame of the sightings")
+            out = np.zeros(len(ids), dtype=bool)
+            for j, (landmark_id, pixels) in enumerate(zip(ids.tolist(), np.asarray(z, dtype=float))):
+                held = self._held.setdefault(landmark_id, [])
+                out[j] = len(held) + 1 >= self.init_sightings
+                if not out[j]:
+                    held.append((int(k), pixels.copy()))
+            return out
         if self.init_max_depth is None:
             return np.ones(len(ids), dtype=bool)
         if len(ids) and ids.max() >= len(self._eligible):
@@ -132,10 +165,41 @@ class DelayedInitialisation:
         self._eligible[ids[self.camera.depth(np.asarray(z, dtype=float)) <= self.init_max_depth]] = True
         return ready
 
+    def initial_pixels(self, ids: np.ndarray, z: np.ndarray, world_T_imu: np.ndarray, pose_of) -> np.ndarray:
+        """Pixels (n, 4) from which to triangulate the landmarks ``ids`` that :meth:`ready` let in, seen
+        as ``z`` from ``world_T_imu``, and how many fell back to ``z`` because their sightings do not fit one point.
+
+        ``z`` itself, or with ``init_sightings > 1`` the projection into the current camera of the
+        Gauss-Newton point of all their sightings (the earlier ones at ``pose_of(frame)``), whose stereo
+        triangulation is that point. The point must fit them: ``sum |r|^2 / sigma^2 <=
+        chi2_{4n-3}^-1(FIT_PROBABILITY)`` (4 pixels per sighting, 3 parameters), else, or when the point
+        does not project with positive disparity, ``z``. Releases the held sightings."""
+        z = np.asarray(z, dtype=float)
+        if self.init_sightings == 1:
+            return z, 0
+        out, discarded = z.copy(), 0
+        for j, landmark_id in enumerate(np.asarray(ids, dtype=np.int64).tolist()):
+            held = self._held.pop(landmark_id, [])
+            if not held:
+                continue
+            poses = np.array([pose_of(frame) for frame, _ in held] + [world_T_imu])
+            pixels = np.array([p for _, p in held] + [z[j]])
+            m0 = self.camera.triangulate(world_T_imu, z[j:j + 1], 1.0)[0][0]
+            point = self.camera.triangulate_views(poses, pixels, m0)
+            projected = self.camera.project(world_T_imu, point[None])[0]
+            r2 = sum(float(np.sum((p - self.camera.project(T, point[None])[0]) ** 2)) for T, p in zip(poses, pixels))
+            if not r2 / self.pixel_var <= chi2.quantile(FIT_PROBABILITY, 4 * len(poses) - 3):
+                discarded += 1  # the sightings do not fit one point (an outlier, or a tracker's repeated frame)
+            elif np.all(np.isfinite(projected)) and self.camera.disparity(projected) > 0:
+                out[j] = projected
+        return out, discarded
+
     def forget(self, ids: np.ndarray) -> None:
-        """Make ``ids`` wait for a near sighting again."""
+        """Make ``ids`` wait again (for a near sighting, or for ``init_sightings`` new sightings)."""
         ids = np.asarray(ids, dtype=np.int64)
         self._eligible[ids[ids < len(self._eligible)]] = False
+        for landmark_id in ids.tolist():
+            self._held.pop(landmark_id, None)
 
 
 @dataclass

@@ -61,7 +61,8 @@ LANDMARK_INITS = ("triangulation", "constant")
 LINEARISATIONS = ("standard", "fej", "invariant")
 STAT_KEYS = ("observations", "observations_used", "gated_disparity_depth", "duplicate_observations", "gated_chi2",
              "behind_camera",
-             "sightings_before_initialisation", "landmarks_initialised", "landmarks_reinitialised", "landmarks_retired",
+             "sightings_before_initialisation", "inconsistent_sightings",
+             "landmarks_initialised", "landmarks_reinitialised", "landmarks_retired",
              "numerical_failures")
 _UNSEEN, _ACTIVE, _RETIRED = 0, 1, 2
 
@@ -144,7 +145,7 @@ class EKF:
         self._last_sightings = None if last_sightings is None else np.asarray(last_sightings, dtype=np.int64)
         self._pixel_var = float(noise.pixel_sigma) ** 2
         self._gate = config.chi2_gate
-        self._initialisation = DelayedInitialisation(camera, noise.init_max_depth)
+        self._initialisation = DelayedInitialisation(camera, noise)
         slam = config.mode == "slam"
         self._fej = slam and config.linearisation == "fej"
         self._invariant = slam and config.linearisation == "invariant"
@@ -206,7 +207,7 @@ class EKF:
         self._last_seen[used] = k  # accepted sightings only, as the smoother counts them
         new = ok & ~active
         if new.any():
-            waiting = np.flatnonzero(new)[~self._initialisation.ready(ids[new], z[new])]
+            waiting = np.flatnonzero(new)[~self._initialisation.ready(ids[new], z[new], k)]
             new[waiting] = False
             self.stats["sightings_before_initialisation"] += len(waiting)
         if new.any():
@@ -277,7 +278,10 @@ class EKF:
         return float(d2[keep].sum()), keep
 
     def _initialise(self, k: int, ids: np.ndarray, z: np.ndarray, again: np.ndarray) -> None:
-        """Stereo triangulation from the current (updated) pose; see `EKFConfig.landmark_init`."""
+        """Stereo triangulation from the current (updated) pose; see `EKFConfig.landmark_init` (and
+        `DelayedInitialisation.initial_pixels` for the pixels it linearises at)."""
+        z, inconsistent = self._initialisation.initial_pixels(ids, z, self.mu, self._poses.__getitem__)
+        self.stats["inconsistent_sightings"] += inconsistent
         m, pixel_cov, Hx = self.camera.triangulate(self.mu, z, self._pixel_var)
         n = len(ids)
         if self.config.landmark_init == "constant":

@@ -8,8 +8,8 @@ Observations pass the EKF's gates (:meth:`StereoCamera.valid`: disparity and dep
 landmark already in the graph, a predicted-reprojection check at the predicted pose of the frame
 (the point must lie in front of the camera and its reprojection error must pass a chi-square test,
 ``ISAM2Config.reprojection_probability``). A new landmark is triangulated from the predicted pose of
-its first accepted sighting (with ``NoiseModel.init_max_depth``, the EKF's rule of
-:class:`vislam.core.estimation.DelayedInitialisation` picks that sighting).
+its first accepted sighting (with ``NoiseModel.init_max_depth`` or ``init_sightings``, the EKF's rule of
+:class:`vislam.core.estimation.DelayedInitialisation` picks that sighting and the point it starts at).
 """
 
 from __future__ import annotations
@@ -37,7 +37,8 @@ COUNTERS = (
     "ignored_dropped_landmark",  # observation of a landmark dropped by a recovery
     "landmarks_reinitialised",  # fixed lag: a landmark seen again after it left the window, as a new variable
     "duplicate_observations",  # a second observation of one landmark in one frame
-    "sightings_before_initialisation",  # NoiseModel.init_max_depth: sightings before a landmark may enter
+    "sightings_before_initialisation",  # NoiseModel.init_max_depth / init_sightings: sightings before a landmark may enter
+    "inconsistent_sightings",  # init_sightings: held sightings that do not fit one point (the landmark starts from the last)
     "dropped_factors",  # stereo factors removed by recoveries
     "dropped_landmarks",
     "dropped_degenerate",  # of which: behind every camera observing them when a rebuild was needed
@@ -67,7 +68,7 @@ class GraphFrontEnd:
         self.stereo = factors.StereoFactory(camera, noise.pixel_sigma, config.robust_k, config.robust_kernel)
         p = config.reprojection_probability
         self._reprojection_gate = None if p is None else chi2.quantile(p, 4)
-        self._initialisation = DelayedInitialisation(camera, noise.init_max_depth)
+        self._initialisation = DelayedInitialisation(camera, noise)
         self.stats = {name: 0 for name in COUNTERS}
         self._k = -1
         # Variables: a landmark is the variable of its id, or (seen again after the fixed lag marginalised
@@ -88,6 +89,10 @@ class GraphFrontEnd:
 
     def _landmark_estimate(self, landmark_id: int) -> np.ndarray:
         raise NotImplementedError
+
+    def _sighting_pose(self, k: int) -> np.ndarray:
+        """``world_T_imu`` at which an earlier sighting in frame ``k`` places a landmark (``init_sightings``)."""
+        return self._pose_estimate(k)
 
     def _commit(self, k: int, motion: list, stereo: list, values: gtsam.Values, new_ids: list[int]) -> None:
         raise NotImplementedError
@@ -155,11 +160,13 @@ class GraphFrontEnd:
                     stereo.append((variables[r], self.stereo(k, variables[r], z[r])))
             new = np.array(new_rows, dtype=np.int64)
             if new.size:
-                ready = self._initialisation.ready(ids[new], z[new])
+                ready = self._initialisation.ready(ids[new], z[new], k)
                 self.stats["sightings_before_initialisation"] += int(np.count_nonzero(~ready))
                 new = new[ready]
             if new.size:
-                m, cov = self._initial_landmarks(world_T_imu, z[new])
+                at, inconsistent = self._initialisation.initial_pixels(ids[new], z[new], world_T_imu, self._sighting_pose)
+                self.stats["inconsistent_sightings"] += inconsistent
+                m, cov = self._initial_landmarks(world_T_imu, at)
                 for r, point, P in zip(new, m, cov):
                     var = self._new_variable(int(ids[r])) if variables[r] in self._marginalized else variables[r]
                     self._lm_cov[var] = P

@@ -53,6 +53,9 @@ class ISAM2Smoother(GraphFrontEnd):
     def _pose_estimate(self, k: int) -> np.ndarray:
         return self._cache[X(k)]
 
+    def _sighting_pose(self, k: int) -> np.ndarray:
+        return self._online[k]  # the EKF's choice too (its pose right after frame k); the lag may have dropped X(k)
+
     def _landmark_estimate(self, landmark_id: int) -> np.ndarray:
         key = L(landmark_id)
         value = self.isam.calculateEstimatePoint3(key)

@@ -79,3 +79,37 @@ def test_gate_rejects_zero_negative_disparity_and_far_points():
     z = np.array([[600.0, 180, 590, 180], [600, 180, 600, 180], [600, 180, 605, 180], [600, 180, 599.9, 180]])
     assert camera.valid(z, min_disparity=0.5, max_depth=120.0).tolist() == [True, False, False, False]
     assert camera.valid(z[:1], 0.5, max_depth=camera.fsu * camera.baseline / 10 - 1).tolist() == [False]
+
+
+def test_triangulate_views_is_gtsams_triangulation_of_the_left_and_right_cameras():
+    """Gauss-Newton over three noisy stereo sightings against GTSAM's optimised triangulation of the six
+    monocular views (left and right cameras: the same reprojection cost). GTSAM's LM stops at its default
+    tolerance, so ours must reach a cost no higher, near its point, with a zero numeric gradient."""
+    world_T_imu0, m = scene(1)
+    poses = np.array([world_T_imu0 @ se3.exp(0.05 * rng.normal(size=6)) for _ in range(3)])
+    z = np.array([camera.project(T, m)[0] for T in poses]) + rng.normal(scale=0.5, size=(3, 4))
+    start = camera.triangulate(poses[-1], z[-1:], 1.0)[0][0]
+    point = camera.triangulate_views(poses, z, start)
+    K = gtsam.Cal3_S2(camera.fsu, camera.fsv, 0.0, camera.cu, camera.cv)
+    right = np.eye(4)
+    right[0, 3] = camera.baseline
+    views, pixels = gtsam.Pose3Vector(), gtsam.Point2Vector()
+    for T, zj in zip(poses, z):
+        world_T_cam = T @ camera.imu_T_cam
+        views.append(gtsam.Pose3(world_T_cam))
+        pixels.append(zj[:2])
+        views.append(gtsam.Pose3(world_T_cam @ right))
+        pixels.append(zj[2:])
+    reference = gtsam.triangulatePoint3(views, K, pixels, 1e-9, True)
+    def cost(q):
+        return sum(np.sum((zj - camera.project(T, q[None])[0]) ** 2) for T, zj in zip(poses, z))
+
+    assert np.linalg.norm(point - start) > 1e-2  # the views moved it
+    assert cost(point) <= cost(reference) + 1e-12 and cost(point) < 0.9 * cost(start)
+    np.testing.assert_allclose(point, reference, atol=1e-3 * np.linalg.norm(reference))
+    eps = 1e-5
+    gradient = [(cost(point + eps * e) - cost(point - eps * e)) / (2 * eps) for e in np.eye(3)]
+    np.testing.assert_allclose(gradient, 0.0, atol=1e-5)
+    # noise-free sightings: the true point, from a start 10% off
+    clean = np.array([camera.project(T, m)[0] for T in poses])
+    np.testing.assert_allclose(camera.triangulate_views(poses, clean, 1.1 * m[0]), m[0], atol=1e-8)

@@ -443,6 +443,55 @@ def test_duplicates_and_delayed_initialisation_match_the_ekf():
         assert np.isclose(cam.world_to_camera(np.eye(4), est.landmarks[0])[2], 17.0, rtol=0.02)
 
 
+def test_init_sightings_matches_the_ekf():
+    """``init_sightings = 2`` on a handmade stream (the camera stands still): both backends hold each
+    landmark's first valid sighting and start it at its second, at the Gauss-Newton point of both."""
+    from vislam.filters.ekf import EKF, EKFConfig
+
+    cam = synthetic.kitti_camera()
+    at = lambda depth, x: cam.project_camera(np.array([x, 0.2, depth]))  # noqa: E731
+    stream = [  # (ids, pixels) per frame
+        ([5, 6], [at(30.0, 1.0), at(10.0, -1.0)]),
+        ([5, 6, 7], [at(34.0, 1.0), at(10.0, -1.0), at(12.0, 2.0)]),  # 5 and 6 enter, 7 is held
+        ([6, 7], [at(10.0, -1.0), at(12.0, 2.0)]),  # 7 enters
+    ]
+    noise = NoiseModel(init_sightings=2)
+    ekf = EKF(cam, np.eye(4), noise, EKFConfig())
+    smoother = ISAM2Smoother(cam, np.eye(4), noise, ISAM2Config())
+    starts, triangulate = [], smoother._initial_landmarks
+    smoother._initial_landmarks = lambda T, z: starts.append(triangulate(T, z)[0]) or triangulate(T, z)
+    for k, (ids, z) in enumerate(stream):
+        f = Frame(k, 0.1 * k, 0.1 if k else 0.0, np.zeros(6), np.array(ids), np.array(z))
+        ekf.process(f)
+        smoother.process(f)
+    a, b = ekf.result(), smoother.result()
+    assert b.per_frame["new_landmarks"].tolist() == [0, 2, 1]
+    assert a.landmark_ids.tolist() == b.landmark_ids.tolist() == [5, 6, 7]
+    assert a.stats["sightings_before_initialisation"] == b.stats["sightings_before_initialisation"] == 3
+    assert a.stats["observations_used"] == 1 and b.stats["factors_added"] == 4  # the held sightings are not used
+    two_views = cam.triangulate_views(np.array([np.eye(4)] * 2), np.array([at(30.0, 1.0), at(34.0, 1.0)]),
+                                      cam.triangulate(np.eye(4), at(34.0, 1.0)[None], 1.0)[0][0])
+    np.testing.assert_allclose(ekf._first[5], two_views, atol=1e-6)  # both start there
+    np.testing.assert_allclose(starts[0][0], two_views, atol=1e-6)
+    assert 30.0 < cam.world_to_camera(np.eye(4), two_views)[2] < 34.0
+
+
+def test_init_sightings_places_a_landmark_held_beyond_the_lag():
+    """A landmark first seen at frame 0 and again at frame 12, after the lag marginalised pose 0: it
+    enters at frame 12 from the online estimate of pose 0."""
+    cam = synthetic.kitti_camera()
+    at = lambda depth, x: cam.project_camera(np.array([x, 0.2, depth]))  # noqa: E731
+    smoother = ISAM2Smoother(cam, np.eye(4), NoiseModel(init_sightings=2), ISAM2Config(fixed_lag=4, marginalize_every=2))
+    for k in range(14):
+        ids, z = [1, 2], [at(10.0, -1.0), at(12.0, 2.0)]
+        if k in (0, 12):
+            ids, z = ids + [9], z + [at(20.0, 1.0)]
+        smoother.process(Frame(k, 0.1 * k, 0.1 if k else 0.0, np.zeros(6), np.array(ids), np.array(z)))
+    est = smoother.result()
+    assert est.stats["marginalized_poses"] > 0 and 9 in est.landmark_ids.tolist()
+    assert np.isclose(cam.world_to_camera(np.eye(4), est.landmarks[est.landmark_ids.tolist().index(9)])[2], 20.0, rtol=1e-3)
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_default_config_is_within_ten_percent_of_the_batch_optimum(seed):
     """The default iSAM2 (relinearisation threshold 0.1, skip 10, two final forced updates, a lag of 100
