@@ -212,7 +212,8 @@ def setup_text(mc: dict) -> str:
     """One sentence: what the Monte Carlo ran."""
     init = "" if mc["init_max_depth_m"] is None else f", landmarks initialised within {mc['init_max_depth_m']:g} m"
     if mc.get("init_sightings", 1) > 1:
-        init += f", landmarks initialised at sighting {mc['init_sightings']} from the Gauss-Newton point of all of them"
+        init += (f", each landmark initialised at its sighting {mc['init_sightings']}, at the Gauss-Newton point of its first "
+                 f"{mc['init_sightings']}")
     return (f"{mc['runs']} seeds of the synthetic drive with noise matched to the noise model (no bias), landmarks "
             f"seen up to {mc['landmark_range_m']:g} m{init}. Pose NEES (6 dof) averaged over runs; two-sided 95% "
             f"bounds [{mc['bounds'][0]:.2f}, {mc['bounds'][1]:.2f}].")

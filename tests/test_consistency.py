@@ -191,6 +191,20 @@ def test_the_monte_carlo_bounds_catch_a_1_7x_overconfident_ekf(monkeypatch):
         assert mc["summary"][name]["anees_mean"] > hi, (name, mc["summary"][name])
 
 
+@pytest.mark.parametrize("sightings", [2, 1])
+def test_two_sightings_make_the_invariant_ekf_consistent_at_60_m(sightings):
+    """The default 400-frame drive, landmarks to 60 m, seeds 0..9 (N = 10, bounds as above): started at
+    the Gauss-Newton point of its first two sightings, the invariant EKF's ANEES is inside (measured:
+    5.63). Started from one triangulation (``init_sightings = 1``, the default) it is outside (10.13):
+    the test can fail, on the fault it is about."""
+    cfg = config.resolve()
+    cfg = dataclasses.replace(cfg, noise=dataclasses.replace(cfg.noise, init_sightings=sightings))
+    mc = consistency.monte_carlo(cfg, MC_RUNS, jobs=2, variants=("invariant",))
+    lo, hi = mc["bounds"]
+    inside = lo <= mc["summary"]["invariant"]["anees_mean"] <= hi
+    assert inside == (sightings == 2), mc["summary"]
+
+
 def test_monte_carlo_cli_rejects_a_bad_range(tmp_path, capsys):
     out = tmp_path / "mc"
     assert main(["consistency", "synthetic-small", "--runs", "3", "--landmark-range", "0.5", "--out", str(out)]) == 2
