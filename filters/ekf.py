@@ -74,7 +74,7 @@ class EKFConfig:
     - ``mode``: ``"deadreckon"`` (prediction only), ``"mapping"`` (pose from the prediction, each
       landmark its own 3x3 covariance, updated independently) or ``"slam"`` (joint pose + landmarks).
     - ``landmark_init``: ``"triangulation"`` (stereo triangulation at the first valid sighting, or the one
-      :class:`vislam.core.estimation.DelayedInitialisation` picks, with covariance
+      :class:`vislam.core.estimation.DelayedInitialisation` picks, at the point it gives, with covariance
       ``G R G^T + Hx Sigma_pose Hx^T`` and cross-covariance ``Hx Sigma_pose,.``; in mapping mode the pose is
       given, so only ``G R G^T``) or ``"constant"`` (``landmark_init_var I``, uncorrelated; course: 5e-3).
     - ``landmark_init_var``: m^2 per axis, used by ``"constant"`` only.
