@@ -165,7 +165,7 @@ class DelayedInitialisation:
         self._eligible[ids[self.camera.depth(np.asarray(z, dtype=float)) <= self.init_max_depth]] = True
         return ready
 
-    def initial_pixels(self, ids: np.ndarray, z: np.ndarray, world_T_imu: np.ndarray, pose_of) -> np.ndarray:
+    def initial_pixels(self, ids: np.ndarray, z: np.ndarray, world_T_imu: np.ndarray, pose_of) -> tuple[np.ndarray, int]:
         """Pixels (n, 4) from which to triangulate the landmarks ``ids`` that :meth:`ready` let in, seen
         as ``z`` from ``world_T_imu``, and how many fell back to ``z`` because their sightings do not fit one point.
 
