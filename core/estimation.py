@@ -138,6 +138,7 @@ class DelayedInitialisation:
     def __init__(self, camera, noise: NoiseModel):
         self.camera, self.init_max_depth, self.init_sightings = camera, noise.init_max_depth, noise.init_sightings
         self.pixel_var = float(noise.pixel_sigma) ** 2
+        self._fit_limit = chi2.quantile(FIT_PROBABILITY, 4 * self.init_sightings - 3) if self.init_sightings > 1 else None
         self._eligible = np.zeros(0, dtype=bool)  # by landmark id
         self._held: dict[int, list[tuple[int, np.ndarray]]] = {}  # id -> earlier sightings (frame, pixels)
 
@@ -186,9 +187,9 @@ class DelayedInitialisation:
             pixels = np.array([p for _, p in held] + [z[j]])
             m0 = self.camera.triangulate(world_T_imu, z[j:j + 1], 1.0)[0][0]
             point = self.camera.triangulate_views(poses, pixels, m0)
-            projected = self.camera.project(world_T_imu, point[None])[0]
-            r2 = sum(float(np.sum((p - self.camera.project(T, point[None])[0]) ** 2)) for T, p in zip(poses, pixels))
-            if not r2 / self.pixel_var <= chi2.quantile(FIT_PROBABILITY, 4 * len(poses) - 3):
+            predicted = np.array([self.camera.project(T, point[None])[0] for T in poses])
+            projected = predicted[-1]  # into the current camera
+            if not np.sum((pixels - predicted) ** 2) / self.pixel_var <= self._fit_limit:
                 discarded += 1  # the sightings do not fit one point (an outlier, or a tracker's repeated frame)
             elif np.all(np.isfinite(projected)) and self.camera.disparity(projected) > 0:
                 out[j] = projected
