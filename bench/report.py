@@ -99,7 +99,9 @@ def robust_note(config: dict, calibrated: bool = False) -> str:
         "Both backends see the same landmarks (one variable per id) and use the same noise model and "
         f"disparity/depth gates (disparity > {noise.get('min_disparity')} px, depth <= {noise.get('max_depth')} m). "
         "They differ in outlier handling, because a filter cannot revisit an observation: the EKF rejects an "
-        + (f"observation whose 4-dof innovation d² exceeds the χ²(4) {p} quantile, " if p is not None else "no observation by its innovation, ")
+        + (f"observation whose 4-dof innovation d² exceeds the χ²(4) {p} quantile"
+           + (" or whose residual at the updated estimate does, against the pixel noise, " if ekf.get("posterior_gate") else ", ")
+           if p is not None else "no observation by its innovation, ")
         + "while iSAM2 "
         + (f"downweights with a {kernel} kernel (k = {k} on the whitened residual) " if k is not None else "uses no robust kernel ")
         + (f"and rejects an observation of a known landmark only if its predicted reprojection fails the χ²(4) {gate} "

@@ -3,7 +3,8 @@
 Prediction (:func:`vislam.filters.prediction.motion`): ``mu <- mu exp(tau u^)``, ``Sigma_pose <- A Sigma_pose A^T + W``
 and ``Sigma_{pose,m} <- A Sigma_{pose,m}`` with ``A = exp(-tau ad(u))``; ``W = tau diag(process_noise)``
 (per second, :class:`vislam.core.estimation.NoiseModel`). Update with all accepted observations of a frame at
-once, ``z = M pi(cam_T_imu T^-1 m)`` (:mod:`vislam.filters.ekf_update`); the pose is corrected on the right,
+once, ``z = M pi(cam_T_imu T^-1 m)`` (:mod:`vislam.filters.ekf_update`), behind an innovation gate and a
+posterior residual test (`EKFConfig`); the pose is corrected on the right,
 ``mu <- mu exp((K r)_pose^)``, the landmarks additively (with the invariant error, below, the whole state
 is corrected on the left instead).
 
@@ -60,7 +61,7 @@ MODES = ("deadreckon", "mapping", "slam")
 LANDMARK_INITS = ("triangulation", "constant")
 LINEARISATIONS = ("standard", "fej", "invariant")
 STAT_KEYS = ("observations", "observations_used", "gated_disparity_depth", "duplicate_observations", "gated_chi2",
-             "behind_camera",
+             "gated_posterior", "behind_camera",
              "sightings_before_initialisation", "inconsistent_sightings",
              "landmarks_initialised", "landmarks_reinitialised", "landmarks_retired",
              "numerical_failures")
@@ -79,7 +80,14 @@ class EKFConfig:
       given, so only ``G R G^T``) or ``"constant"`` (``landmark_init_var I``, uncorrelated; course: 5e-3).
     - ``landmark_init_var``: m^2 per axis, used by ``"constant"`` only.
     - ``chi2_probability``: per-observation Mahalanobis gate ``d2 <= chi2_4^-1(p)`` with the
-      observation's own 4x4 innovation covariance; ``None`` disables it.
+      observation's own 4x4 innovation covariance; ``None`` disables it (and the posterior test).
+    - ``posterior_gate`` (SLAM mode): after the update, an observation whose residual at the updated
+      mean, ``e = z - h(x+)``, fails ``e^T R^-1 e <= chi2_4^-1(p)`` is dropped and the update redone
+      from the prior without it, until none fails (``gated_posterior``). The innovation gate judges an
+      observation against ``S = H P H^T + R``, wide while the pose is uncertain, so an outlier can pass
+      it and pull the pose; at the posterior the other observations have fixed the pose. For an inlier
+      ``e ~ R S^-1 r`` has covariance ``R - H P+ H^T <= R``, so the test drops one with probability at
+      most ``1 - p``: the post-fit residual test of GNSS Kalman filtering, at the innovation gate's ``p``.
     - ``retire_after``: frames without an accepted sighting after which a landmark is marginalised (its
       rows and columns dropped, last mean and covariance kept in the map) when the filter is not told
       each landmark's last sighting; ``None`` keeps every landmark.
@@ -98,6 +106,7 @@ class EKFConfig:
     landmark_init: str = "triangulation"
     landmark_init_var: float = 5e-3
     chi2_probability: float | None = 0.999
+    posterior_gate: bool = True
     retire_after: int | None = 3
     min_predicted_depth: float = 0.1
     joseph: bool = False
@@ -236,37 +245,52 @@ class EKF:
         r = z - z_hat
         try:
             if self.config.mode == "slam":
-                nis, keep = self._joint_update(ids, r, H_pose, H_landmark)
+                nis, inside, keep = self._joint_update(ids, z, r, H_pose, H_landmark)
             else:
                 nis, keep = self._mapping_update(ids, r, H_landmark)
+                inside = keep
         except np.linalg.LinAlgError:
             self.stats["numerical_failures"] += 1  # the frame's update is skipped; the state is untouched
             return 0.0, 0, ids[:0]
         used = int(np.count_nonzero(keep))
         self.stats["observations_used"] += used
-        self.stats["gated_chi2"] += len(keep) - used
+        self.stats["gated_chi2"] += len(keep) - int(np.count_nonzero(inside))
+        self.stats["gated_posterior"] += int(np.count_nonzero(inside)) - used
         return nis, 4 * used, ids[keep]
 
-    def _joint_update(self, ids, r, H_pose, H_landmark) -> tuple[float, np.ndarray]:
-        """The joint update with the rows that pass the gate; its NIS and those rows."""
+    def _joint_update(self, ids, z, r, H_pose, H_landmark) -> tuple[float, np.ndarray, np.ndarray]:
+        """The joint update with the rows that pass the innovation gate and then the posterior test
+        (`EKFConfig.posterior_gate`): its NIS, the rows inside the gate and the rows used."""
         rows = upd.landmark_rows(self._slot[ids])
         S = upd.observation_covariances(self.P, H_pose, H_landmark, rows, self._pixel_var)
-        keep = upd.mahalanobis(S, r) <= self._gate
+        inside = upd.mahalanobis(S, r) <= self._gate
+        keep = inside.copy()
+        while keep.any():
+            dx, P, nis = upd.joint_update(self.P, H_pose[keep], H_landmark[keep], rows[keep], r[keep],
+                                          self._pixel_var, self.config.joseph)
+            if not (np.all(np.isfinite(dx)) and np.all(np.isfinite(P))):
+                raise np.linalg.LinAlgError("non-finite EKF update")
+            mu, means = self._corrected(dx)
+            if not self.config.posterior_gate:
+                break
+            e = z[keep] - self.camera.project(mu, means[self._slot[ids[keep]]])
+            fails = ~(np.einsum("ni,ni->n", e, e) <= self._gate * self._pixel_var)  # NaN (behind the camera) fails
+            if not fails.any():
+                break
+            keep[np.flatnonzero(keep)[fails]] = False
         if not keep.any():
-            return 0.0, keep
-        dx, P, nis = upd.joint_update(self.P, H_pose[keep], H_landmark[keep], rows[keep], r[keep],
-                                      self._pixel_var, self.config.joseph)
-        if not (np.all(np.isfinite(dx)) and np.all(np.isfinite(P))):
-            raise np.linalg.LinAlgError("non-finite EKF update")
-        if self._invariant:
-            self.mu, self._mean[self._active] = invariant.correct(self.mu, self._mean[self._active], dx)
-        else:
-            self.mu = self.mu @ se3.exp(dx[:6])
-            self._mean[self._active] += dx[6:].reshape(-1, 3)
+            return 0.0, inside, keep
+        self.mu, self._mean[self._active] = mu, means
         if self._fej:  # into the tangent at the new mean, nullspace-preserving (module docstring)
             upd.transform_pose(P, se3.adjoint(se3.exp(-dx[:6])))
         self.P = P
-        return nis, keep
+        return nis, inside, keep
+
+    def _corrected(self, dx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The pose and the active landmarks' means after the correction ``dx`` (module docstring)."""
+        if self._invariant:
+            return invariant.correct(self.mu, self._mean[self._active], dx)
+        return self.mu @ se3.exp(dx[:6]), self._mean[self._active] + dx[6:].reshape(-1, 3)
 
     def _mapping_update(self, ids, r, H_landmark) -> tuple[float, np.ndarray]:
         dm, P, d2 = upd.independent_updates(self._cov[ids], H_landmark, r, self._pixel_var, self.config.joseph)

@@ -67,7 +67,8 @@ def random_covariance(rng, D):
 
 class DenseJointEKF:
     """Reference: the textbook joint EKF that keeps every landmark, dense ``H`` over the whole state,
-    ``K = P H^T S^-1`` by a dense solve; the same gates and triangulation as the filter under test."""
+    ``K = P H^T S^-1`` by a dense solve; the same gates (the innovation gate, then the posterior test)
+    and triangulation as the filter under test."""
 
     def __init__(self, camera, world_T_imu0, noise: NoiseModel, config: EKFConfig):
         self.camera, self.noise, self.config = camera, noise, config
@@ -96,15 +97,21 @@ class DenseJointEKF:
             H, r = dense_h(H_pose, H_landmark, upd.landmark_rows(slots), D), (z - z_hat)
             keep = np.array([r[i] @ np.linalg.solve(Hi @ self.P @ Hi.T + var * np.eye(4), r[i]) <= self.config.chi2_gate
                              for i, Hi in enumerate(H.reshape(len(slots), 4, D))])
-            H, r = H[np.repeat(keep, 4)], r[keep].ravel()
-        if len(slots) and keep.any():
-            S = H @ self.P @ H.T + var * np.eye(len(H))
-            K = np.linalg.solve(S, H @ self.P).T
-            dx = K @ r
-            self.mu = self.mu @ se3.exp(dx[:6])
-            self.m = self.m + dx[6:].reshape(-1, 3)
+        while len(slots) and keep.any():  # the update, redone without the rows that fail the posterior test
+            Hk, rk = H[np.repeat(keep, 4)], r[keep].ravel()
+            S = Hk @ self.P @ Hk.T + var * np.eye(len(Hk))
+            K = np.linalg.solve(S, Hk @ self.P).T
+            dx = K @ rk
+            mu, m = self.mu @ se3.exp(dx[:6]), self.m + dx[6:].reshape(-1, 3)
+            e = z - self.camera.project(mu, m[slots])
+            fails = keep & ~(np.sum(e**2, axis=1) <= self.config.chi2_gate * var)
+            if self.config.posterior_gate and fails.any():
+                keep &= ~fails
+                continue
+            self.mu, self.m = mu, m
             self.P = self.P - K @ S @ K.T
             self.P = 0.5 * (self.P + self.P.T)
+            break
         new = ok & ~known
         for i, zi in zip(frame.landmark_ids[new], frame.pixels[new]):
             m, cov, Hx = self.camera.triangulate(self.mu, zi[None], var)

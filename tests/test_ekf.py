@@ -115,6 +115,37 @@ def test_landmark_predicted_behind_the_camera_is_not_used():
     assert np.all(np.isfinite(ekf.P)) and np.linalg.eigvalsh(ekf.P).min() > 0
 
 
+def test_posterior_test_drops_an_outlier_the_innovation_gate_lets_through():
+    """The camera stands still; at frame 1 the pose is uncertain (0.3 m, 1.8 degrees), so landmark 0's
+    10 px shift passes the innovation gate (its S holds ~20 px of pose uncertainty). The other seven
+    landmarks fix the pose, and at the posterior its residual fails the test: the update is redone
+    without it, exactly the update of a frame that never had that row."""
+    rng = np.random.default_rng(0)
+    q = np.column_stack([rng.uniform(-3, 3, 8), rng.uniform(-1, 1, 8), rng.uniform(8, 15, 8)])
+    z = camera.project_camera(q)
+    shifted = z.copy()
+    shifted[0, [0, 2]] += 10.0  # uL and uR: a lateral shift, the disparity unchanged
+    noise = NoiseModel(process_noise=(1.0, 1.0, 1.0, 0.01, 0.01, 0.01))
+    ids = np.arange(8)
+
+    def run_frames(second, config=EKFConfig()):
+        ekf = EKF(camera, np.eye(4), noise, config)
+        ekf.process(make_frame(0, ids, z))
+        ekf.process(second)
+        return ekf
+
+    tested = run_frames(make_frame(1, ids, shifted))
+    assert tested.stats["gated_posterior"] == 1 and tested.stats["gated_chi2"] == 0
+    assert tested.stats["observations_used"] == 7
+    without_row = run_frames(make_frame(1, ids[1:], z[1:]))
+    np.testing.assert_allclose(tested.mu, without_row.mu, atol=1e-12)
+    np.testing.assert_allclose(tested.P, without_row.P, atol=1e-12)
+    untested = run_frames(make_frame(1, ids, shifted), EKFConfig(posterior_gate=False))
+    assert untested.stats["gated_posterior"] == 0 and untested.stats["observations_used"] == 8
+    shift = [np.linalg.norm(se3.log(e.mu)) for e in (tested, untested)]
+    assert shift[0] < 1e-9 < 1e-3 < shift[1]  # the outlier moved the untested filter's pose
+
+
 def test_retired_landmark_seen_again_is_reinitialised():
     z = camera.project_camera(np.array([[1.0, 0.5, 10.0], [-1.0, 0.2, 12.0]]))
     ekf = EKF(camera, np.eye(4), NoiseModel(), EKFConfig(retire_after=2))
@@ -162,7 +193,7 @@ def test_modes(small_drive):
     assert 0.8 < anis < 1.25  # consistent with the synthetic noise
     s = slam.stats
     assert all(isinstance(v, int) for v in s.values())
-    assert s["observations"] == (s["observations_used"] + s["gated_disparity_depth"] + s["gated_chi2"]
+    assert s["observations"] == (s["observations_used"] + s["gated_disparity_depth"] + s["gated_chi2"] + s["gated_posterior"]
                                  + s["behind_camera"] + s["landmarks_initialised"] + s["landmarks_reinitialised"])
     assert len(slam.landmark_ids) == s["landmarks_initialised"]
     assert slam.pose_cov.shape == (small_drive.num_frames, 6, 6)
