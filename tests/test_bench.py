@@ -86,3 +86,13 @@ def test_bench_is_a_library_call(tmp_path):
     with pytest.raises(datasets.DatasetError, match="distinct names"):
         harness.bench([dataset, dataset], config.resolve(), tmp_path / "twice")
     assert not (tmp_path / "twice").exists()
+
+
+def test_the_reports_outlier_note_says_whether_the_ekf_tests_its_posterior_residuals():
+    from vislam.bench import report
+
+    base = {"ekf": {"chi2_probability": 0.999}, "isam2": {"robust_k": 2.8, "reprojection_probability": 0.999,
+                                                          "reprojection_floor_px": 10.0}, "noise": {}}
+    on = report.robust_note({**base, "ekf": {**base["ekf"], "posterior_gate": True}})
+    off = report.robust_note({**base, "ekf": {**base["ekf"], "posterior_gate": False}})
+    assert "residual at the updated estimate" in on and "residual at the updated estimate" not in off
