@@ -247,26 +247,40 @@ class ISAM2Smoother(GraphFrontEnd):
     # -- bounded memory --------------------------------------------------------------------
     def _marginalize(self, k: int) -> None:
         """Marginalise the poses and landmarks leaving the window (`FixedLag.leaving`) on iSAM2's own Bayes
-        tree, as GTSAM's ``IncrementalFixedLagSmoother`` does: one update re-eliminates every clique with
-        the leaving keys ordered first (``constrainedKeys``), so that they are leaves, and
+        tree, as GTSAM's ``IncrementalFixedLagSmoother`` does: one update re-eliminates the cliques that
+        hold the leaving keys or their neighbours in the graph (and their ancestors) with the leaving
+        keys ordered first (``constrainedKeys``), so that they are leaves, and
         ``marginalizeLeaves`` replaces their factors by the marginal, a ``LinearContainerFactor`` at the
         current linearisation point; iSAM2 keeps the linearisation points of its variables fixed. Nothing
         is relinearised: a rebuild at the current estimate instead takes a Gauss-Newton step from there
-        for the whole window, which moved 0027.npz's online pose by 0.8 m at its first marginalisation."""
+        for the whole window, which moved 0027.npz's online pose by 0.8 m at its first marginalisation.
+
+        Why the neighbours suffice: the separator of a clique is the set of variables outside its
+        subtree adjacent to one inside, so a clique whose separator holds a leaving key has a neighbour
+        of that key in its subtree, and is re-eliminated as that neighbour's clique or its ancestor.
+        (GTSAM's smoother marks the same cliques by walking the Bayes tree, which the Python wrapper
+        does not expose.)"""
         old_poses, old_lms = self._lag.leaving(k, self._landmarks)
         if not old_poses:
             return
         drop = [X(j) for j in old_poses] + [L(lid) for lid in old_lms]
         leaving = set(drop)
-        order, every, kept = gtsam.KeyGroupMap(), gtsam.KeyList(), gtsam.KeyList()  # kept: the next held keys
+        order, kept = gtsam.KeyGroupMap(), gtsam.KeyList()  # kept: the next held keys
         for key in self.isam.getLinearizationPoint().keys():
             order.insert2(key, 0 if key in leaving else 1)
-            every.push_back(key)
             if key not in leaving:
                 kept.push_back(key)
+        index, held = self.isam.getVariableIndex(), self.isam.getFactorsUnsafe()
+        near = set(drop)
+        for key in drop:
+            for i in index.at(key):
+                near.update(held.at(i).keys())
+        marked = gtsam.KeyList()
+        for key in near:
+            marked.push_back(key)
         p = gtsam.ISAM2UpdateParams()
         p.constrainedKeys = order
-        p.extraReelimKeys = every
+        p.extraReelimKeys = marked
         leaves = gtsam.KeyList()
         for key in drop:
             leaves.push_back(key)
