@@ -44,11 +44,12 @@ def test_marginalised_filter_equals_dense_joint_ekf(small_drive):
 def test_landmarks_seen_again_stay_one_variable_and_equal_the_dense_joint_ekf(small_drive):
     """With the dataset's last sightings, a landmark seen again after a gap is never re-initialised
     (as in the smoother); marginalising each one after its last sighting is exact, so the filter is
-    the joint EKF that keeps every landmark, at the cost of the landmarks between first and last sighting."""
+    the joint EKF that keeps every landmark, at the cost of the landmarks between first and last sighting
+    (``max_unseen = None``; the default lets a landmark go after 100 unseen frames, tested below)."""
     data = small_drive
     retired = run(data, retire_after=3)
     assert retired.stats["landmarks_reinitialised"] > 10  # the drive has landmarks seen again after gaps
-    config = EKFConfig()
+    config = EKFConfig(max_unseen=None)
     ekf = EKF(data.camera, data.initial_world_T_imu, NoiseModel(), config, data.last_sightings())
     reference = DenseJointEKF(data.camera, data.initial_world_T_imu, NoiseModel(), config)
     for frame in frames(data):
@@ -67,6 +68,23 @@ def test_landmarks_seen_again_stay_one_variable_and_equal_the_dense_joint_ekf(sm
     assert np.all(est.per_frame["state_dim"] <= 6 + 3 * np.array(open_at))
 
 
+
+
+def test_a_landmark_unseen_for_max_unseen_frames_leaves_the_state_and_comes_back_new(small_drive):
+    """With the dataset's last sightings, a landmark that goes ``max_unseen`` frames without an accepted
+    sighting is marginalised although it will be seen again, and is re-initialised when it is: after
+    every frame the state holds only landmarks accepted within the last ``max_unseen`` frames."""
+    data, gap = small_drive, 10
+    ekf = EKF(data.camera, data.initial_world_T_imu, NoiseModel(), EKFConfig(max_unseen=gap), data.last_sightings())
+    for frame in frames(data):
+        ekf.process(frame)
+        assert np.all(ekf._last_seen[ekf._active] > frame.k - gap)
+    est = ekf.result()
+    assert est.stats["landmarks_reinitialised"] > 10
+    whole = EKF(data.camera, data.initial_world_T_imu, NoiseModel(), EKFConfig(max_unseen=None), data.last_sightings())
+    for frame in frames(data):
+        whole.process(frame)
+    assert whole.result().per_frame["state_dim"].max() > est.per_frame["state_dim"].max()
 
 
 def test_noise_free_drive_stays_on_the_truth(rigid_noise_free_drive):
