@@ -270,11 +270,11 @@ class ISAM2Smoother(GraphFrontEnd):
             order.insert2(key, 0 if key in leaving else 1)
             if key not in leaving:
                 kept.push_back(key)
-        index, held = self.isam.getVariableIndex(), self.isam.getFactorsUnsafe()
+        index, graph = self.isam.getVariableIndex(), self.isam.getFactorsUnsafe()
         near = set(drop)
         for key in drop:
             for i in index.at(key):
-                near.update(held.at(i).keys())
+                near.update(graph.at(i).keys())
         marked = gtsam.KeyList()
         for key in near:
             marked.push_back(key)
