@@ -3,7 +3,8 @@
     python bench/scripts/bench_ekf.py real ../shared/data/03.npz [--noise course] [--threads 1] [--linearisation invariant]
     python bench/scripts/bench_ekf.py synthetic [--seeds 0 1 2 3] [--linearisation fej]
 
-``real`` runs full SLAM on every feature and prints one JSON line: load and filter wall time, peak
+``real`` runs full SLAM on every feature (with the dataset's last sightings, as the bench does; e.g.
+the 10.npz-sized drive of ``vislam synth large.npz --size large``) and prints one JSON line: load and filter wall time, peak
 RSS (``getrusage``, the whole process) and the filter's counters. ``synthetic`` runs dead reckoning,
 mapping and SLAM on seeded drives with and without 3% outliers and prints ATE (translation RMSE in
 the truth's world frame) and the mapping-only landmark error.
@@ -47,7 +48,7 @@ def run(dataset, noise, config):
     from vislam.core.estimation import frames
     from vislam.filters.ekf import EKF
 
-    ekf = EKF(dataset.camera, dataset.initial_world_T_imu, noise, config)
+    ekf = EKF(dataset.camera, dataset.initial_world_T_imu, noise, config, dataset.last_sightings())  # as the bench runs it
     for frame in frames(dataset):
         ekf.process(frame)
     return ekf.result()
