@@ -41,7 +41,7 @@ def _selection(parser: argparse.ArgumentParser) -> None:
                         help="use frames START to STOP-1 (before --max-frames)")
     parser.add_argument("--repair-repeated-frames", action="store_true",
                         help="repair the frames the feature tracker repeated (vislam datasets --check counts them): "
-                             "drop the copied rows and move the lagging tracks' later rows back")
+                             "drop the copied rows and split each track through them into landmarks of their own")
     _truth(parser)
 
 
@@ -177,7 +177,7 @@ def cmd_datasets(args) -> int:
     print(f"{'extrinsic check':30s} {check.summary()}")
     if dataset.repeated_frames:
         print(f"{'repeated frames':30s} WARNING: the tracker repeated {dataset.repeated_frames} frames and the tracks "
-              "through them lag from then on; --repair-repeated-frames (run, bench, calibrate, consistency) repairs them")
+              "through them go on at other points; --repair-repeated-frames (run, bench, calibrate, consistency) repairs them")
     return 0
 
 

@@ -155,7 +155,7 @@ def dataset_metrics(dataset: Dataset, results: dict[str, runner.RunResult]) -> t
         "frames": stats["frames"], "landmarks": stats["landmarks"], "observations": stats["observations"],
         "duration_s": stats["duration_s"], "release": stats["release"], "ground_truth": dataset.truth,
         "repeated_frames": stats["repeated_frames"], "repeats_repaired": stats["repeats_repaired"],
-        "rows_moved_back": stats["rows_moved_back"],
+        "landmarks_split_off": stats["landmarks_split_off"],
         "backends": {b: backend_metrics(dataset, r) for b, r in results.items()},
         "comparison": comp,
     }, series

@@ -20,12 +20,12 @@ def _percent(fraction) -> str:
 
 
 def _repaired(d: dict) -> str:
-    """Frames the tracker repeated (`vislam.core.datasets.repeats`): "0", "91, repaired (30,729 rows moved
-    back)" or "91, as recorded"."""
+    """Frames the tracker repeated (`vislam.core.datasets.repeats`): "0", "91, repaired (2,345 tracks split
+    off)" or "91, as recorded"."""
     n = d.get("repeated_frames")
     if not n:
         return _f(n)
-    return f"{n}, repaired ({d['rows_moved_back']:,} rows moved back)" if d.get("repeats_repaired") else f"{n}, as recorded"
+    return f"{n}, repaired ({d['landmarks_split_off']:,} tracks split off)" if d.get("repeats_repaired") else f"{n}, as recorded"
 
 
 def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:

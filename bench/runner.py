@@ -69,8 +69,8 @@ def load_selected(spec, selection: Selection = Selection(), find_truth: bool = T
                             frame_range=selection.frame_range, truth=selection.truth, find_truth=find_truth,
                             repair_repeats=selection.repair_repeats)
     if dataset.repair is None and dataset.repeated_frames:
-        log.warning("%s: the feature tracker repeated %d frames and the tracks through them lag (used as recorded; "
-                    "--repair-repeated-frames repairs them)", dataset.name, dataset.repeated_frames)
+        log.warning("%s: the feature tracker repeated %d frames and the tracks through them go on at other points "
+                    "(used as recorded; --repair-repeated-frames repairs them)", dataset.name, dataset.repeated_frames)
     return dataset
 
 

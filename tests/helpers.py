@@ -144,10 +144,23 @@ def make_frame(k, ids, pixels, u=np.zeros(6), tau=0.1):
     return Frame(k, 0.1 * k, tau if k else 0.0, np.asarray(u, float), np.asarray(ids), np.asarray(pixels, float))
 
 
+def with_repeats(clean: Observations, repeated: set[int]) -> Observations:
+    """What the course's tracker records at a repeated frame k: every row of a landmark also seen at
+    k - 1 copies that row (`vislam.core.datasets.repeats`); the other rows are kept."""
+    frames, ids, z = clean.frames_of_rows(), clean.landmark_ids, clean.pixels.copy()
+    for k in sorted(repeated):
+        ids_a, _ = clean.frame(k - 1)
+        rows = np.flatnonzero((frames == k) & np.isin(ids, ids_a))
+        for r in rows:
+            z[r] = z[(frames == k - 1) & (ids == ids[r])][0]
+    return Observations(clean.frame_ptr, ids, z)
+
+
 def with_lag(clean: Observations, repeated: set[int]) -> Observations:
-    """What the course's tracker records: a track's row at frame k is its clean row at k - n, n the
-    repeated frames after its first sighting up to k; so at a repeat every tracked row copies the last.
-    (A row whose k - n the track did not see is left out.)"""
+    """A tracker whose tracks lag: a track's row at frame k is its clean row at k - n, n the repeated
+    frames after its first sighting up to k, so at a repeat every tracked row copies the last. (A row
+    whose k - n the track did not see is left out.) Errors of a few pixels, common and inside the
+    reprojection gate; not what the course's tracker does after a repeat (`with_repeats`)."""
     frames, ids, z = clean.frames_of_rows(), clean.landmark_ids, clean.pixels
     rows = []
     for lid in np.unique(ids):

@@ -86,8 +86,8 @@ def test_calibration_recovers_the_noise_of_synthetic_drives(seed):
 
 
 def lagging(ds, fraction, seed):
-    """The course tracker's fault (`vislam.core.datasets.repeats`) on a synthetic drive: ``fraction`` of
-    the frames repeated at random, every track through them lagging from then on."""
+    """A tracker fault on a synthetic drive (`helpers.with_lag`): ``fraction`` of the frames repeated at
+    random, every track through them lagging from then on."""
     from dataclasses import replace
 
     from helpers import with_lag
@@ -112,8 +112,8 @@ def test_huber_is_chosen_on_gaussian_pixels_and_gross_outliers(outliers, seed):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_geman_mcclure_is_chosen_on_the_course_trackers_lag(seed):
-    """The course tracker's lag with 10% of the frames repeated (the course drives: 8-15%) makes
+def test_geman_mcclure_is_chosen_on_lagging_tracks(seed):
+    """Tracks that lag, with 10% of the frames repeated (the course drives repeat 8-15%), make
     errors of a few pixels inside the floor, where Huber's constant pull costs: Geman-McClure, on the
     default drive (V 1.15-1.17 against 0.94-0.99; iSAM2's ATE goes from 8.7-11.9 m to 3.8-7.2 m).
     Known limit: on the 120-frame small drive with every 10th frame repeated, seed 1 gives Huber

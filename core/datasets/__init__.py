@@ -10,6 +10,8 @@ import dataclasses
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
+
 from vislam.core.datasets import course2019, course2021, course2025, kitti_vo, repeats, synthetic, truth as truth_files
 from vislam.core.datasets.base import Dataset, DatasetError, Observations
 from vislam.core.datasets.sources import DictSource, NpzSource
@@ -97,11 +99,23 @@ def load(spec: str | Path, feature_stride: int = 1, max_frames: int | None = Non
             source.close()
         if truth is None and find_truth:
             truth = truth_files.beside(path)
-    if repair_repeats:
-        observations, repair = repeats.repair(dataset.observations)
-        dataset = dataclasses.replace(dataset, observations=observations, repair=repair)
+    repeated = dataset.observations.repeated_frames() if repair_repeats else None  # of the whole recording
     if truth is not None:
         dataset = truth_files.attach(dataset, Path(truth))
     if feature_stride != 1 or max_frames is not None or frame_range is not None:
         dataset = dataset.select(feature_stride, max_frames, frame_range)
+    if repair_repeats:
+        start = frame_range[0] if frame_range is not None else 0
+        dataset = _repaired(dataset, repeated[start: start + dataset.num_frames])
     return dataset
+
+
+def _repaired(dataset: Dataset, repeated) -> Dataset:
+    """``dataset`` with its repeated frames repaired (`repeats.repair`); the tracks split off are new
+    landmarks, with no known true position."""
+    observations, repair = repeats.repair(dataset.observations, repeated, dataset.num_landmarks)
+    count = max(dataset.num_landmarks, int(observations.landmark_ids.max(initial=-1)) + 1)
+    landmarks = dataset.gt_landmarks
+    if landmarks is not None and count > len(landmarks):
+        landmarks = np.vstack([landmarks, np.full((count - len(landmarks), 3), np.nan)])
+    return dataclasses.replace(dataset, observations=observations, repair=repair, num_landmarks=count, gt_landmarks=landmarks)

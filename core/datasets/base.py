@@ -67,11 +67,11 @@ class Observations:
 @dataclass(frozen=True)
 class Repair:
     """What `vislam.core.datasets.repeats.repair` changed at load: frames found repeated, copied rows
-    dropped, later rows of lagging tracks moved back."""
+    dropped, pieces of tracks after a repeat given landmark ids of their own."""
 
     repeated_frames: int = 0
     dropped_copies: int = 0
-    moved_rows: int = 0
+    new_landmarks: int = 0
 
 
 @dataclass(frozen=True)
@@ -84,7 +84,8 @@ class Dataset:
     NaN where unknown); ``gt_kind`` says whether they are ``"ground truth"`` or a ``"reference"``
     solution and ``gt_source`` where they come from. ``start_world_T_imu`` is the first pose where the
     file itself gives one (the generator's and kitti00-vo's world frames); otherwise the world is the
-    first IMU pose. Landmark ids are the file's feature indices, kept through any selection.
+    first IMU pose. Landmark ids are the file's feature indices, kept through any selection; the
+    repair of repeated frames numbers the tracks it splits off from the file's ``num_landmarks`` on.
     """
 
     name: str
@@ -143,7 +144,7 @@ class Dataset:
             "nonpositive_disparity": int(np.count_nonzero(disparity <= 0)),
             "repeated_frames": self.repeated_frames,
             "repeats_repaired": self.repair is not None,
-            "rows_moved_back": 0 if self.repair is None else self.repair.moved_rows,
+            "landmarks_split_off": 0 if self.repair is None else self.repair.new_landmarks,
             "ground_truth": self.truth,
         }
 

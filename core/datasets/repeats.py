@@ -2,22 +2,21 @@
 
 The course files' feature tracker sometimes repeats a frame: every landmark it tracked from the
 previous frame keeps that frame's pixels exactly (all four coordinates, which sub-pixel tracking
-never does twice), while the landmarks it detects anew in that frame are measured as usual. Each
-track that lives through a repeat then lags one frame for the rest of its life: its row at frame
-``k`` was measured in the image of frame ``k - n``, ``n`` the repeats after its first sighting.
+never does twice), while the landmarks it detects anew in that frame are measured as usual. After
+the repeat a track goes on under the same id, but on another point of the scene: taken alone, its
+rows before and its rows after the repeat each fit one point at their own frames.
 
-Measured against the KITTI poses of 0027.npz (91 repeated frames, 46% of its rows in lagging
-tracks): as recorded, the stereo motion between frames is zero across each repeat and normal after
-it, so vision alone turns 0.87 times the true angle and travels 0.90 times the true distance, and a
-landmark triangulated with the true poses drifts forward 3.8% of the camera's motion by its tenth
-sighting. After `repair`, the stereo rotation matches (slope 1.00) and the drift is gone (0.3%).
-0020, 0022 and 03 repeat 6–14% of their frames in the same way.
+Measured against the KITTI poses (`tests/test_repeats.py`, pixel residuals of tracks triangulated at
+the true poses, MAD sigma; near points): tracks that cross no repeat fit to 0.63 px on 0020 and
+0.77 px on 0027. Tracks that cross one fit to 2.8 and 3.4 px as recorded; split at each repeat, their
+pieces fit to 0.59 and 0.76 px, like the others. Moving each later row back by the repeats it crossed
+(a track that lags, the repair of sessions 6–11) leaves 1.38 and 2.24 px.
 
-`Observations.repeated_frames` finds the repeats; `repair` drops each repeated row (the copy) and moves
-every later row of a lagging track back by its lag. A drive without repeats (the generator's, KITTI's)
-comes back unchanged. Not the default (``datasets.load(..., repair_repeats=True)``,
-``--repair-repeated-frames``): on the course drives it makes vision agree with the truth, but with the
-noise `vislam calibrate` then fits, 0020's estimates get worse (README, "Repeated frames").
+`Observations.repeated_frames` finds the repeats; `repair` drops each repeated row (the copy) and
+gives every piece of a track after a repeat a landmark id of its own, numbered from
+``first_new_id`` on. A drive without repeats (the generator's, KITTI's) comes back unchanged. Not the
+default (``datasets.load(..., repair_repeats=True)``, ``--repair-repeated-frames``; README,
+"Repeated frames").
 """
 
 from __future__ import annotations
@@ -27,9 +26,12 @@ import numpy as np
 from vislam.core.datasets.base import Observations, Repair
 
 
-def repair(obs: Observations) -> tuple[Observations, Repair]:
-    """The observations with each track's lag removed (module docstring), and what changed."""
-    repeated = obs.repeated_frames()
+def repair(obs: Observations, repeated: np.ndarray | None = None, first_new_id: int = 0) -> tuple[Observations, Repair]:
+    """The observations with the copies dropped and each track split at the repeats it crossed
+    (module docstring), and what changed. ``repeated`` (T,) bool: the repeated frames, found in
+    ``obs`` when None (a selection passes those of the whole recording). New ids start at
+    ``max(first_new_id, largest id + 1)``."""
+    repeated = obs.repeated_frames() if repeated is None else np.asarray(repeated, dtype=bool)
     if not repeated.any():
         return obs, Repair()
     crossed = np.cumsum(repeated)  # repeats up to and including each frame
@@ -38,10 +40,13 @@ def repair(obs: Observations) -> tuple[Observations, Repair]:
     ids, k = obs.landmark_ids[order], frames[order]
     first_row = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
     first_frame = np.repeat(k[first_row], np.diff(np.r_[first_row, ids.size]))
-    lag = crossed[k] - crossed[first_frame]
-    moved = k - lag
-    # a copy lands on the frame of the row it copies
-    copy = np.r_[False, (ids[1:] == ids[:-1]) & (moved[1:] == moved[:-1])]
+    piece = crossed[k] - crossed[first_frame]  # repeats crossed since the track's first sighting
+    # a copy: a row at a repeated frame of a track seen in the frame before
+    copy = repeated[k] & np.r_[False, (ids[1:] == ids[:-1]) & (k[1:] == k[:-1] + 1)]
     keep = ~copy
-    repaired = Observations.from_triplets(obs.frame_ptr.size - 1, moved[keep], ids[keep], obs.pixels[order][keep])
-    return repaired, Repair(int(repeated.sum()), int(copy.sum()), int(np.count_nonzero(keep & (lag > 0))))
+    later = keep & (piece > 0)
+    _, new = np.unique(ids[later] * (int(piece.max()) + 1) + piece[later], return_inverse=True)
+    out = ids.copy()
+    out[later] = max(int(first_new_id), int(ids.max()) + 1) + new
+    repaired = Observations.from_triplets(obs.frame_ptr.size - 1, k[keep], out[keep], obs.pixels[order][keep])
+    return repaired, Repair(int(repeated.sum()), int(copy.sum()), int(new.max(initial=-1)) + 1)
