@@ -35,8 +35,10 @@ class BatchSmoother(GraphFrontEnd):
     def _landmark_estimate(self, landmark_id: int) -> np.ndarray:
         return self.initial.atPoint3(L(landmark_id))
 
-    def _commit(self, k, motion, stereo, values, new_ids) -> None:
+    def _commit(self, k, motion, stereo, values, new_ids, priors) -> None:
         for f in motion:
+            self.graph.add(f)
+        for _, f in priors:
             self.graph.add(f)
         for lid, f in stereo:
             self.graph.add(f)

@@ -55,6 +55,14 @@ class ISAM2Config:
     # Each costs a marginal (tens of ms). None = no pose covariances.
     online_covariance_every: int | None = None
     max_recovery_attempts: int = 5  # per failed update, before falling back to the pose chain
+    # A weak copy of each new landmark's first sighting (`factors.landmark_priors`: bearing and range
+    # from that pose, the stereo covariance times this squared): 1e-4 of one sighting's information,
+    # which moves no estimate measurably, but keeps a landmark determinate when its stereo factors
+    # carry none (relinearised behind every camera it is seen from, where GTSAM's stereo factor has
+    # zero Jacobians, or all of its sightings down-weighted by the kernel). Without it GTSAM finds the
+    # system indeterminate, and the rebuild after it moved 0027.npz's heading by 5 degrees (README).
+    # None = no such factor.
+    landmark_prior_scale: float | None = 100.0
 
     def __post_init__(self):
         def positive_or_none(name, minimum=0.0):
@@ -72,7 +80,7 @@ class ISAM2Config:
             raise ValueError(f"fixed_lag must be at least 2 frames (or 0: full smoothing), got {lag!r}")
         if self.robust_kernel not in ROBUST_KERNELS:
             raise ValueError(f"robust_kernel must be one of {', '.join(ROBUST_KERNELS)}, got {self.robust_kernel!r}")
-        for name in ("robust_k", "relinearize_landmark_m"):
+        for name in ("robust_k", "relinearize_landmark_m", "landmark_prior_scale"):
             positive_or_none(name)
         if self.reprojection_probability is not None:
             chi2.quantile(self.reprojection_probability, 4)  # validates the range

@@ -118,6 +118,24 @@ def between_factor(k: int, u: np.ndarray, tau: float, noise: NoiseModel) -> gtsa
     return gtsam.BetweenFactorPose3(X(k - 1), X(k), pose3(motion_increment(u, tau)), gaussian(se3.covariance_to_gtsam(W)))
 
 
+def landmark_priors(k: int, landmark_ids, z: np.ndarray, camera: StereoCamera, pixel_sigma: float,
+                    scale: float) -> list[gtsam.NonlinearFactor]:
+    """For each new landmark, a weak copy of its first sighting ``z`` (n, 4) in frame ``k``: a
+    ``BearingRangeFactor3D(X(k), L(id))`` at the stereo point ``p`` in the IMU frame, with ``scale^2`` times
+    its pixel-noise covariance ``C`` mapped to (bearing, range): ``J C J^T``, ``J = [B^T (I - u u^T) / r; u^T]``
+    (``u = p / r``, ``B`` the bearing's tangent basis). A relative factor: it adds no information about
+    the global transform, and defines the point wherever the stereo factor cannot (behind the camera)."""
+    p, C, _ = camera.triangulate(np.eye(4), np.asarray(z, dtype=float).reshape(-1, 4), pixel_sigma**2)
+    out = []
+    for lid, p_j, C_j in zip(landmark_ids, p, C):
+        r = float(np.linalg.norm(p_j))
+        u = p_j / r
+        bearing = gtsam.Unit3(p_j)
+        J = np.vstack([bearing.basis().T @ (np.eye(3) - np.outer(u, u)) / r, u[None]])
+        out.append(gtsam.BearingRangeFactor3D(X(k), L(int(lid)), bearing, r, gaussian(scale**2 * J @ C_j @ J.T)))
+    return out
+
+
 class StereoFactory:
     """Builds ``GenericStereoFactor3D`` for one camera with one shared noise model."""
 

@@ -2,7 +2,8 @@
 
 The graph (see :mod:`vislam.smoothers.factors`): a Pose3 ``X(k) = world_T_imu`` per frame, a prior on
 ``X(0)``, one ``BetweenFactorPose3`` per step with the EKF's ``W(tau)``, and one
-``GenericStereoFactor3D`` per accepted stereo observation of landmark ``L(id)``.
+``GenericStereoFactor3D`` per accepted stereo observation of landmark ``L(id)``, and a wide prior on each
+landmark tied to the pose of its first sighting (``ISAM2Config.landmark_prior_scale``, `factors.landmark_priors`).
 
 Observations pass the EKF's gates (:meth:`StereoCamera.valid`: disparity and depth) and, for a
 landmark already in the graph, a predicted-reprojection check at the predicted pose of the frame
@@ -59,7 +60,8 @@ class GraphFrontEnd:
     """What both smoothers share: gating, landmark initialisation and factor construction.
 
     Subclasses provide the current estimates (``_pose_estimate``, ``_landmark_estimate``) and commit
-    one frame's new factors and values (``_commit``).
+    one frame's new factors and values (``_commit``: ``stereo`` and ``priors`` are (variable, factor)
+    pairs, ``priors`` those of the new landmarks ``new_ids``).
     """
 
     def __init__(self, camera: StereoCamera, world_T_imu0: np.ndarray, noise: NoiseModel, config: ISAM2Config):
@@ -94,7 +96,8 @@ class GraphFrontEnd:
         """``world_T_imu`` at which an earlier sighting in frame ``k`` places a landmark (``init_sightings``)."""
         return self._pose_estimate(k)
 
-    def _commit(self, k: int, motion: list, stereo: list, values: gtsam.Values, new_ids: list[int]) -> None:
+    def _commit(self, k: int, motion: list, stereo: list, values: gtsam.Values, new_ids: list[int],
+                priors: list) -> None:
         raise NotImplementedError
 
     # -- the frame -------------------------------------------------------------------------
@@ -121,6 +124,7 @@ class GraphFrontEnd:
         values.insert(X(k), factors.pose3(world_T_imu))
 
         stereo: list[tuple[int, gtsam.NonlinearFactor]] = []
+        priors: list[tuple[int, gtsam.NonlinearFactor]] = []
         new_ids: list[int] = []
         ids = np.asarray(frame.landmark_ids, dtype=np.int64)
         z = np.asarray(frame.pixels, dtype=float).reshape(-1, 4)
@@ -173,9 +177,13 @@ class GraphFrontEnd:
                     values.insert(L(var), np.asarray(point, dtype=float))
                     stereo.append((var, self.stereo(k, var, z[r])))
                     new_ids.append(var)
+                if self.config.landmark_prior_scale is not None:
+                    priors = list(zip(new_ids, factors.landmark_priors(k, new_ids, z[new], self.camera, self.noise.pixel_sigma,
+                                                                       self.config.landmark_prior_scale)))
+
         self._per_frame["stereo_factors"].append(len(stereo))
         self._per_frame["new_landmarks"].append(len(new_ids))
-        self._commit(k, motion, stereo, values, new_ids)
+        self._commit(k, motion, stereo, values, new_ids, priors)
 
     def _new_variable(self, landmark_id: int) -> int:
         """A new variable for a landmark seen again after the fixed lag marginalised its last one."""

@@ -63,13 +63,13 @@ class ISAM2Smoother(GraphFrontEnd):
         return value
 
     # -- the update ------------------------------------------------------------------------
-    def _commit(self, k, motion, stereo, values, new_ids) -> None:
+    def _commit(self, k, motion, stereo, values, new_ids, priors) -> None:
         start = self._ledger.next_index
         graph = gtsam.NonlinearFactorGraph()
         for f in motion:
             graph.add(f)
             self._ledger.add(f)
-        for lid, f in stereo:
+        for lid, f in stereo + priors:
             graph.add(f)
             self._ledger.add(f, lid)
         for lid in new_ids:
@@ -112,7 +112,7 @@ class ISAM2Smoother(GraphFrontEnd):
         self._per_frame["forced_relinearization"].append(forced)
         self._per_frame["variables_relinearized"].append(result.getVariablesRelinearized() if result else -1)
         self._per_frame["variables_reeliminated"].append(result.getVariablesReeliminated() if result else -1)
-        world_T_imu = self.isam.calculateEstimatePose3(X(k)).matrix()
+        world_T_imu = self._new_pose(k, values)
         self._cache[X(k)] = world_T_imu
         self._online.append(world_T_imu)
         every = self.config.online_covariance_every
@@ -124,6 +124,19 @@ class ISAM2Smoother(GraphFrontEnd):
         if self._lag.due(k):
             self._marginalize(k)
         self._per_frame["live_factors"].append(len(self._ledger))
+
+    def _new_pose(self, k: int, values: gtsam.Values) -> np.ndarray:
+        """``X(k)`` after its frame's update. GTSAM can fail in the back-substitution too (an
+        indeterminate landmark, seen with QR): then the smoother recovers as after a failed update, and
+        if even that pose cannot be computed, keeps its prediction."""
+        try:
+            return self.isam.calculateEstimatePose3(X(k)).matrix()
+        except RuntimeError as exc:
+            self._recover(exc, k, self._ledger.next_index, values)
+        try:
+            return self.isam.calculateEstimatePose3(X(k)).matrix()
+        except RuntimeError:
+            return self._cache[X(k)]
 
     def _held_keys(self) -> gtsam.KeyList:
         """Every key of the ISAM2 object (kept incrementally; rebuilt after a rebuild)."""

@@ -135,9 +135,26 @@ def test_noise_free_drive_gives_the_truth(noise_free_drive):
     assert est.stats["recoveries"] == 0 and est.stats["gated_reprojection"] == 0
 
 
-def _converged_config():
+def _converged_config(**changes):
     # Relinearise everything on every update, and iterate at the end: iSAM2 then reaches the batch optimum.
-    return ISAM2Config(relinearize_threshold=0.0, relinearize_skip=1, final_updates=10)
+    return ISAM2Config(**{"relinearize_threshold": 0.0, "relinearize_skip": 1, "final_updates": 10, **changes})
+
+
+def test_the_landmark_priors_move_the_optimum_by_a_hundredth_of_its_uncertainty(tiny_drive):
+    """Each prior adds 1e-4 of one sighting's information (`ISAM2Config.landmark_prior_scale` = 100),
+    a few of that sighting's sigmas from the optimum. It pulls a landmark
+    seen n times by about 1e-4 x (a few) x sqrt(n) of its posterior sigma: below 1e-2 for n up to
+    hundreds, and the poses by less still. Measured: 3.0e-4 sigma at most, poses 4.1e-6 m."""
+    d = tiny_drive
+    plain = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), _converged_config(landmark_prior_scale=None)), d)
+    ids = np.array(sorted(plain._landmarks))
+    plain = plain.result(marginal_ids=ids)
+    with_priors = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), _converged_config()), d).result()
+    np.testing.assert_array_equal(plain.landmark_ids, with_priors.landmark_ids)
+    moved = with_priors.landmarks - plain.landmarks
+    d2 = np.einsum("ni,ni->n", moved, np.linalg.solve(plain.landmark_cov, moved[..., None])[..., 0])
+    assert 0 < np.sqrt(d2.max()) < 1e-2
+    assert np.abs(with_priors.smoothed_world_T_imu - plain.smoothed_world_T_imu).max() < 1e-4
 
 
 def test_isam2_equals_the_batch_solve_on_the_same_graph(tiny_drive):
@@ -215,10 +232,12 @@ class _BehindAtInitialisation(ISAM2Smoother):
 
 
 def test_landmark_behind_the_camera_after_initialisation_is_recovered(tiny_drive):
-    """GTSAM raises (indeterminate system: the factor has a zero Jacobian behind the camera); the run
-    goes on with the landmark dropped and a fresh ISAM2 built from the accumulated graph."""
+    """Without landmark priors, GTSAM raises (indeterminate system: the factor has a zero Jacobian
+    behind the camera); the run goes on with the landmark dropped and a fresh ISAM2 built from the
+    accumulated graph."""
     d = tiny_drive
-    sm = _run(_BehindAtInitialisation(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config()), d)
+    config = ISAM2Config(landmark_prior_scale=None)
+    sm = _run(_BehindAtInitialisation(d.camera, d.initial_world_T_imu, NoiseModel(), config), d)
     est = sm.result()
     frames_with_new = int(np.count_nonzero(np.asarray(est.per_frame["new_landmarks"]) > 0))
     assert est.world_T_imu.shape[0] == d.num_frames
@@ -227,10 +246,25 @@ def test_landmark_behind_the_camera_after_initialisation_is_recovered(tiny_drive
     assert est.stats["landmarks"] == est.stats["landmarks_added"] - frames_with_new
     assert est.stats["ignored_dropped_landmark"] > 0  # later sightings of the dropped landmarks
     # The rest of the map still constrains the trajectory.
-    clean = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config()), d).result()
+    clean = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), config), d).result()
     dead = _run(DeadReckoning(d.initial_world_T_imu, NoiseModel()), d).result()
     assert _ate(est.smoothed_world_T_imu, d.gt_world_T_imu) < _ate(dead.world_T_imu, d.gt_world_T_imu)
     assert np.all(np.isfinite(est.landmarks)) and np.all(np.isfinite(clean.landmarks))
+
+
+def test_a_landmark_prior_keeps_a_landmark_behind_the_camera_determinate(tiny_drive):
+    """With its prior (the default) the same landmarks raise nothing: no recovery, no rebuild. Their
+    later sightings are gated as behind the camera, and the trajectory is that of the run without
+    them, to the prior's effect (< 1e-4 m on this drive, above)."""
+    d = tiny_drive
+    est = _run(_BehindAtInitialisation(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config()), d).result()
+    assert est.stats["recoveries"] == est.stats["rebuilds"] == est.stats["dropped_landmarks"] == 0
+    assert est.stats["behind_camera"] > 0
+    dropped = _run(_BehindAtInitialisation(d.camera, d.initial_world_T_imu, NoiseModel(),
+                                           ISAM2Config(landmark_prior_scale=None)), d).result()
+    dead = _run(DeadReckoning(d.initial_world_T_imu, NoiseModel()), d).result()
+    assert _ate(est.smoothed_world_T_imu, d.gt_world_T_imu) < _ate(dead.world_T_imu, d.gt_world_T_imu)
+    assert abs(_ate(est.smoothed_world_T_imu, d.gt_world_T_imu) - _ate(dropped.smoothed_world_T_imu, d.gt_world_T_imu)) < 0.01
 
 
 class _FailsOnce:
@@ -269,6 +303,33 @@ def test_a_failed_update_that_added_nothing_drops_little(tiny_drive, where):
         assert est.per_frame["forced_relinearization"][-1]
     assert est.stats["recoveries"] == 1 and est.stats["last_resort_rebuilds"] == 0
     assert est.stats["dropped_landmarks"] == 0 and est.stats["landmarks"] == est.stats["landmarks_added"]
+
+
+def test_a_failed_back_substitution_is_recovered(tiny_drive):
+    """GTSAM can raise when the new pose is computed, after an update that passed (seen with QR on
+    0027.npz): the frame had no pose, and the next one failed looking it up. Now the smoother
+    recovers as after a failed update, and every frame gets a pose."""
+
+    class FailsToEstimate(_FailsOnce):
+        def update(self, *args):
+            return self.isam.update(*args)
+
+        def calculateEstimatePose3(self, key):
+            if self.armed:
+                self.armed = False
+                raise RuntimeError("Indeterminant linear system detected while working near variable")
+            return self.isam.calculateEstimatePose3(key)
+
+    d = tiny_drive
+    sm = ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config())
+    for frame in frames(d):
+        if frame.k == 20:
+            sm.isam = FailsToEstimate(sm.isam)
+        sm.process(frame)
+    est = sm.result()
+    assert est.stats["recoveries"] == 1 and est.world_T_imu.shape[0] == d.num_frames
+    dead = _run(DeadReckoning(d.initial_world_T_imu, NoiseModel()), d).result()
+    assert _ate(est.world_T_imu, d.gt_world_T_imu) < _ate(dead.world_T_imu, d.gt_world_T_imu)
 
 
 def _process_with_an_uninformative_marginal(d, config, fail_at):
