@@ -260,7 +260,7 @@ def write_report(out, mc: dict, cfg) -> None:
 
 
 # The keys `matched` sets whatever the configuration says (so a sweep does not vary them for the check).
-MATCHED_KEYS = ("ekf.mode", "ekf.posterior_gate", "ekf.max_unseen", "isam2.robust_k", "isam2.robust_kernel", "isam2.reprojection_probability", "isam2.reprojection_floor_px",
+MATCHED_KEYS = ("ekf.mode", "ekf.posterior_gate", "ekf.max_landmarks", "isam2.robust_k", "isam2.robust_kernel", "isam2.reprojection_probability", "isam2.reprojection_floor_px",
                 "isam2.relinearize_skip", "isam2.relinearize_threshold", "isam2.online_covariance_every", "isam2.fixed_lag")
 
 
@@ -280,7 +280,7 @@ def matched(cfg, num_frames: int):
     p = cfg.ekf.chi2_probability
     return dataclasses.replace(
         cfg,
-        ekf=dataclasses.replace(cfg.ekf, mode="slam", posterior_gate=False, max_unseen=None),
+        ekf=dataclasses.replace(cfg.ekf, mode="slam", posterior_gate=False, max_landmarks=None),
         isam2=dataclasses.replace(cfg.isam2, robust_k=None, robust_kernel="huber", reprojection_probability=p,
                                   reprojection_floor_px=0.0,
                                   relinearize_skip=1, relinearize_threshold=0.01, fixed_lag=0,

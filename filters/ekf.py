@@ -15,10 +15,12 @@ an accepted sighting. As long as a retired landmark is never observed again, the
 active landmarks are therefore identical to those of the joint EKF that keeps every landmark; a
 retired landmark keeps its estimate at retirement (the joint EKF would still move it through its
 correlation with the pose). Under ``retire_after`` a retired id that is seen again is re-initialised
-as a new landmark and counted. So is one that the dataset says will be seen again but that has gone
-``max_unseen`` frames without an accepted sighting: as iSAM2's fixed lag does, this bounds the state
-on drives that come back to old landmarks (the 10.npz-sized drive held up to 5,280 state rows, and
-took 464 s for its first 1,500 frames, when each landmark stayed until its last sighting).
+as a new landmark and counted. So is one that the dataset says will be seen again but that had to
+leave a state holding more than ``max_landmarks``, the longest unseen first: this bounds the state on
+drives that come back to old landmarks (the 10.npz-sized drive held up to 5,280 state rows, and took
+464 s for its first 1,500 frames, when each landmark stayed until its last sighting), while the
+landmarks a drive sees again after a long gap stay (0020.npz, whose standard EKF went from 6.57 m to
+9.76 m when a landmark left after 100 unseen frames).
 
 First-estimates Jacobians (``EKFConfig(linearisation="fej")``, SLAM only; Huang, Mourikis & Roumeliotis,
 "Observability-based rules for designing consistent EKF SLAM estimators", IJRR 2010). A global transform ``T -> G T``,
@@ -94,9 +96,10 @@ class EKFConfig:
     - ``retire_after``: frames without an accepted sighting after which a landmark is marginalised (its
       rows and columns dropped, last mean and covariance kept in the map) when the filter is not told
       each landmark's last sighting; ``None`` keeps every landmark.
-    - ``max_unseen``: frames without an accepted sighting after which a landmark is marginalised even
-      when its last sighting is still to come (module docstring); ``None`` keeps it to its last
-      sighting. The default is iSAM2's default ``fixed_lag``, after which the smoother lets it go too.
+    - ``max_landmarks``: the most landmarks the state holds; beyond it those whose latest accepted
+      sighting is oldest are marginalised, even when a sighting is still to come (module docstring).
+      A compute budget (an update costs the square of the state); ``None`` keeps every landmark to its
+      last sighting.
     - ``min_predicted_depth``: m; an observation whose landmark is predicted at a smaller depth in the
       left camera (behind it, or so close that the Jacobian blows up) is never used (``behind_camera``).
     - ``joseph``: Joseph-form covariance update instead of ``P - K S K^T`` (both symmetrised).
@@ -114,7 +117,7 @@ class EKFConfig:
     chi2_probability: float | None = 0.999
     posterior_gate: bool = True
     retire_after: int | None = 3
-    max_unseen: int | None = 100
+    max_landmarks: int | None = 500
     min_predicted_depth: float = 0.1
     joseph: bool = False
     linearisation: str = "standard"
@@ -130,9 +133,9 @@ class EKFConfig:
             raise ValueError(f"landmark_init_var must be positive, got {self.landmark_init_var}")
         if self.chi2_probability is not None:
             chi2.quantile(self.chi2_probability, 4)  # validates the range
-        for name in ("retire_after", "max_unseen"):
+        for name in ("retire_after", "max_landmarks"):
             if getattr(self, name) is not None and getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1 frame or None, got {getattr(self, name)}")
+                raise ValueError(f"{name} must be >= 1 or None, got {getattr(self, name)}")
         if not self.min_predicted_depth >= 0:
             raise ValueError(f"min_predicted_depth must be >= 0 m, got {self.min_predicted_depth}")
 
@@ -230,12 +233,14 @@ class EKF:
         if new.any():
             self._initialise(k, ids[new], z[new], status[new] == _RETIRED)
         if self._last_sightings is not None:
-            old = self._last_sightings[self._active] <= k
-            if self.config.max_unseen is not None:
-                old |= self._last_seen[self._active] <= k - self.config.max_unseen
-            self._retire(old)
+            self._retire(self._last_sightings[self._active] <= k)
         elif self.config.retire_after is not None:
             self._retire(self._last_seen[self._active] <= k - self.config.retire_after)
+        excess = self._active.size - (self.config.max_landmarks if self.config.max_landmarks is not None else np.inf)
+        if excess > 0:  # the longest unseen go
+            old = np.zeros(self._active.size, dtype=bool)
+            old[np.argsort(self._last_seen[self._active], kind="stable")[: int(excess)]] = True
+            self._retire(old)
         return nis, dof
 
     def _update(self, ids: np.ndarray, z: np.ndarray) -> tuple[float, int, np.ndarray]:

@@ -45,11 +45,11 @@ def test_landmarks_seen_again_stay_one_variable_and_equal_the_dense_joint_ekf(sm
     """With the dataset's last sightings, a landmark seen again after a gap is never re-initialised
     (as in the smoother); marginalising each one after its last sighting is exact, so the filter is
     the joint EKF that keeps every landmark, at the cost of the landmarks between first and last sighting
-    (``max_unseen = None``; the default lets a landmark go after 100 unseen frames, tested below)."""
+    (``max_landmarks = None``; the default holds at most 500, tested below)."""
     data = small_drive
     retired = run(data, retire_after=3)
     assert retired.stats["landmarks_reinitialised"] > 10  # the drive has landmarks seen again after gaps
-    config = EKFConfig(max_unseen=None)
+    config = EKFConfig(max_landmarks=None)
     ekf = EKF(data.camera, data.initial_world_T_imu, NoiseModel(), config, data.last_sightings())
     reference = DenseJointEKF(data.camera, data.initial_world_T_imu, NoiseModel(), config)
     for frame in frames(data):
@@ -70,21 +70,27 @@ def test_landmarks_seen_again_stay_one_variable_and_equal_the_dense_joint_ekf(sm
 
 
 
-def test_a_landmark_unseen_for_max_unseen_frames_leaves_the_state_and_comes_back_new(small_drive):
-    """With the dataset's last sightings, a landmark that goes ``max_unseen`` frames without an accepted
-    sighting is marginalised although it will be seen again, and is re-initialised when it is: after
-    every frame the state holds only landmarks accepted within the last ``max_unseen`` frames."""
-    data, gap = small_drive, 10
-    ekf = EKF(data.camera, data.initial_world_T_imu, NoiseModel(), EKFConfig(max_unseen=gap), data.last_sightings())
-    for frame in frames(data):
-        ekf.process(frame)
-        assert np.all(ekf._last_seen[ekf._active] > frame.k - gap)
-    est = ekf.result()
-    assert est.stats["landmarks_reinitialised"] > 10
-    whole = EKF(data.camera, data.initial_world_T_imu, NoiseModel(), EKFConfig(max_unseen=None), data.last_sightings())
+def test_beyond_max_landmarks_the_longest_unseen_leave_the_state_and_come_back_new(small_drive):
+    """With the dataset's last sightings, a state over ``max_landmarks`` loses the landmarks accepted
+    longest ago, although they will be seen again, and they are re-initialised when they are: after
+    every frame the state holds at most ``max_landmarks``, and none it holds was accepted before one
+    that left it for the budget."""
+    data, cap = small_drive, 12
+    whole = EKF(data.camera, data.initial_world_T_imu, NoiseModel(), EKFConfig(max_landmarks=None), data.last_sightings())
     for frame in frames(data):
         whole.process(frame)
-    assert whole.result().per_frame["state_dim"].max() > est.per_frame["state_dim"].max()
+    assert whole.result().per_frame["state_dim"].max() > 6 + 3 * cap  # the budget binds on this drive
+    ekf = EKF(data.camera, data.initial_world_T_imu, NoiseModel(), EKFConfig(max_landmarks=cap), data.last_sightings())
+    last = data.last_sightings()
+    for frame in frames(data):
+        before = {int(i): int(ekf._last_seen[i]) for i in ekf._active}
+        ekf.process(frame)
+        assert ekf._active.size <= cap
+        evicted = [i for i in before if i not in set(ekf._active.tolist()) and last[i] > frame.k]
+        if evicted:
+            assert min(int(ekf._last_seen[i]) for i in ekf._active) >= max(before[i] for i in evicted)
+    est = ekf.result()
+    assert est.stats["landmarks_reinitialised"] > 0
 
 
 def test_noise_free_drive_stays_on_the_truth(rigid_noise_free_drive):

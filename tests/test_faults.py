@@ -110,10 +110,10 @@ def test_backends_run_to_the_end_with_bounded_error(fault):
         if fault == "zero/negative disparity":
             assert est.stats["gated_disparity_depth"] >= injected, backend
         if fault == "landmark id reappears":
-            # One id is one variable in both backends (the dataset knows its last sighting), within their
-            # windows (EKFConfig.max_unseen, ISAM2Config.fixed_lag: 100 frames since its last accepted
-            # sighting): the impostor's sightings meet the old landmark's estimate and the outlier gates
-            # reject them. An id whose window has passed left the state and comes back new.
+            # One id is one variable in both backends (the dataset knows its last sighting), while it is
+            # in their state (EKFConfig.max_landmarks, ISAM2Config.fixed_lag: 100 frames since its last
+            # accepted sighting): the impostor's sightings meet the old landmark's estimate and the outlier
+            # gates reject them. An id that has left the state comes back new.
             gated = sum(est.stats.get(key, 0) for key in ("gated_chi2", "gated_posterior", "gated_reprojection"))
             assert gated + est.stats.get("landmarks_reinitialised", 0) >= injected, backend
     if fault == "very long tracks (slow drive)":
