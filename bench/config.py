@@ -9,6 +9,7 @@ resolved config beside its results.
 from __future__ import annotations
 
 import dataclasses
+import typing
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,8 +48,16 @@ PRESETS = {
 }
 
 
-def _coerce(name: str, value, current):
-    """``value`` from TOML checked against the type of the field's current value."""
+def _optional(cls) -> set[str]:
+    """The fields of the dataclass ``cls`` that may be None."""
+    return {name for name, hint in typing.get_type_hints(cls).items() if type(None) in typing.get_args(hint)}
+
+
+def _coerce(name: str, value, current, optional: bool = False):
+    """``value`` from TOML checked against the type of the field's current value. TOML has no null: an
+    optional field set to ``false`` is None (off)."""
+    if optional and value is False:
+        return None
     kind = type(current)
     if isinstance(current, tuple):
         if (not isinstance(value, list) or len(value) != len(current)
@@ -79,6 +88,7 @@ RENAMED = {"ekf.fej": "renamed: linearisation = \"fej\"", "isam2.batch_method": 
 def override(obj, values: dict, prefix: str = ""):
     """A copy of the dataclass ``obj`` with ``values`` (nested dicts for nested dataclasses) applied."""
     fields = {f.name for f in dataclasses.fields(obj)}
+    optional = _optional(type(obj))
     changes = {}
     for key, value in values.items():
         name = f"{prefix}{key}"
@@ -91,7 +101,7 @@ def override(obj, values: dict, prefix: str = ""):
                 raise ConfigError(f"config '{name}' must be a table")
             changes[key] = override(current, value, name + ".")
         else:
-            changes[key] = _coerce(name, value, current)
+            changes[key] = _coerce(name, value, current, key in optional)
     try:
         return dataclasses.replace(obj, **changes)
     except (TypeError, ValueError) as exc:
@@ -134,14 +144,14 @@ def toml_value(v) -> str:
 
 
 def to_toml(config: RunConfig) -> str:
-    """TOML of the resolved config (fields that are None are omitted: TOML has no null)."""
+    """TOML of the resolved config; a field that is None is written ``false`` (TOML has no null), which
+    `override` reads back as None."""
     lines = []
     for section in dataclasses.fields(config):
         lines.append(f"[{section.name}]")
         for f in dataclasses.fields(getattr(config, section.name)):
             value = getattr(getattr(config, section.name), f.name)
-            if value is not None:
-                lines.append(f"{f.name} = {toml_value(value)}")
+            lines.append(f"{f.name} = {toml_value(False if value is None else value)}")
         lines.append("")
     return "\n".join(lines)
 

@@ -39,6 +39,25 @@ def test_synth_writes_a_loadable_file(tmp_path, capsys):
     assert ds.gt_world_T_imu is not None and ds.num_frames == 120
 
 
+def test_false_turns_an_optional_setting_off_and_a_dump_reads_back_the_same_config(tmp_path, capsys):
+    """TOML has no null: ``false`` sets an optional field to None, and the dump writes None as ``false``,
+    so a run's config.toml reproduces a config with a default turned off (e.g. `vislam consistency`'s
+    ``max_landmarks = None``)."""
+    from vislam.bench import config, consistency
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[ekf]\nmax_landmarks = false\n[isam2]\nlandmark_prior_scale = false\n")
+    loaded = config.resolve(cfg)
+    assert loaded.ekf.max_landmarks is None and loaded.isam2.landmark_prior_scale is None
+    matched = consistency.matched(config.resolve(), 100)
+    dumped = tmp_path / "dumped.toml"
+    dumped.write_text(config.to_toml(matched))
+    assert config.resolve(dumped) == matched and matched != config.resolve()
+    cfg.write_text("[ekf]\nmode = false\n")  # not optional: still a type error
+    code, _, err = run_cli(capsys, "dump-config", "--config", cfg)
+    assert code == 2 and "must be a string" in err
+
+
 def test_dump_config_roundtrips_and_file_overrides(tmp_path, capsys):
     code, out, _ = run_cli(capsys, "dump-config")
     assert code == 0
