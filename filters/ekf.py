@@ -236,10 +236,10 @@ class EKF:
             self._retire(self._last_sightings[self._active] <= k)
         elif self.config.retire_after is not None:
             self._retire(self._last_seen[self._active] <= k - self.config.retire_after)
-        excess = self._active.size - (self.config.max_landmarks if self.config.max_landmarks is not None else np.inf)
-        if excess > 0:  # the longest unseen go
+        cap = self.config.max_landmarks
+        if cap is not None and self._active.size > cap:  # the longest unseen go
             old = np.zeros(self._active.size, dtype=bool)
-            old[np.argsort(self._last_seen[self._active], kind="stable")[: int(excess)]] = True
+            old[np.argsort(self._last_seen[self._active], kind="stable")[: self._active.size - cap]] = True
             self._retire(old)
         return nis, dof
 
