@@ -44,6 +44,18 @@ class ISAM2Config:
     # the drive. 0 = keep everything (full smoothing, what the consistency check compares against).
     fixed_lag: int = 100
     marginalize_every: int = 10  # frames between marginalisations (fixed_lag > 0)
+    # At each marginalisation, a prior with these standard deviations [dp; dtheta] (m, rad) on the
+    # window's new first pose at its estimate (fixed_lag > 0; None = none). Every factor of the window
+    # is invariant to a rigid motion of the whole window, so the marginal factor alone fixes its gauge,
+    # as loosely as the drift so far: the window's absolute uncertainty grows with the drive while its
+    # relative one does not, and GTSAM 4.3's Cholesky rejects a clique whose equilibrated condition
+    # number passes 6.7e7, about the square of their ratio (README, "The window's anchor"). The
+    # anchor caps the absolute part: 0.1 m plus 0.01 rad over a window of ~100 m, about 1 m, a
+    # thousand times the relative (mm), so a condition number near 1e6. It is loose against what the
+    # frames still to come revise of the first pose (mm to cm): frame 0's prior there (1 mm, 1e-4 rad)
+    # held it and raised the synthetic ATE by up to 75% at a 30-frame lag. Window covariances are
+    # then those of a window known to the anchor's uncertainty.
+    window_anchor_sigma: tuple[float, ...] | None = (0.1, 0.1, 0.1, 0.01, 0.01, 0.01)
     # When a landmark seen in this frame sits farther than this (m) from its linearisation point after
     # the update, relinearise at once (a second, forced update) instead of waiting for the skip: a
     # far landmark triangulated from one noisy disparity otherwise jumps by tens of metres on a stale
@@ -82,6 +94,9 @@ class ISAM2Config:
             raise ValueError(f"robust_kernel must be one of {', '.join(ROBUST_KERNELS)}, got {self.robust_kernel!r}")
         for name in ("robust_k", "relinearize_landmark_m", "landmark_prior_scale"):
             positive_or_none(name)
+        anchor = self.window_anchor_sigma
+        if anchor is not None and not (len(anchor) == 6 and all(isinstance(v, (int, float)) and v > 0 for v in anchor)):
+            raise ValueError(f"window_anchor_sigma must be 6 numbers > 0 (m, m, m, rad, rad, rad) or None, got {anchor!r}")
         if self.reprojection_probability is not None:
             chi2.quantile(self.reprojection_probability, 4)  # validates the range
         for name in ("relinearize_threshold", "reprojection_floor_px", "min_depth"):

@@ -107,9 +107,11 @@ def stereo_point(z: np.ndarray) -> gtsam.StereoPoint2:
     return gtsam.StereoPoint2(float(z[0]), float(z[2]), 0.5 * float(z[1] + z[3]))
 
 
-def prior_factor(world_T_imu: np.ndarray, noise: NoiseModel, k: int = 0) -> gtsam.NonlinearFactor:
-    """The prior on pose ``k`` (frame 0, or where a restarted window begins) with ``noise.prior_covariance``."""
-    return gtsam.PriorFactorPose3(X(k), pose3(world_T_imu), gaussian(se3.covariance_to_gtsam(noise.prior_covariance)))
+def prior_factor(world_T_imu: np.ndarray, noise: NoiseModel, k: int = 0, sigma=None) -> gtsam.NonlinearFactor:
+    """The prior on pose ``k`` (frame 0, or where a restarted window begins) with ``noise.prior_covariance``,
+    or with standard deviations ``sigma`` (6,) ``[dp; dtheta]`` (m, rad) instead."""
+    cov = noise.prior_covariance if sigma is None else np.diag(np.square(sigma))
+    return gtsam.PriorFactorPose3(X(k), pose3(world_T_imu), gaussian(se3.covariance_to_gtsam(cov)))
 
 
 def between_factor(k: int, u: np.ndarray, tau: float, noise: NoiseModel) -> gtsam.NonlinearFactor:

@@ -272,7 +272,10 @@ class ISAM2Smoother(GraphFrontEnd):
         subtree adjacent to one inside, so a clique whose separator holds a leaving key has a neighbour
         of that key in its subtree, and is re-eliminated as that neighbour's clique or its ancestor.
         (GTSAM's smoother marks the same cliques by walking the Bayes tree, which the Python wrapper
-        does not expose.)"""
+        does not expose.)
+
+        The same update anchors the window (``ISAM2Config.window_anchor_sigma``): a prior on the new
+        first pose at its estimate."""
         old_poses, old_lms = self._lag.leaving(k, self._landmarks)
         if not old_poses:
             return
@@ -297,8 +300,15 @@ class ISAM2Smoother(GraphFrontEnd):
         leaves = gtsam.KeyList()
         for key in drop:
             leaves.push_back(key)
+        anchor = gtsam.NonlinearFactorGraph()
+        if self.config.window_anchor_sigma is not None:
+            first = old_poses.stop
+            world_T_imu = self.isam.calculateEstimatePose3(X(first)).matrix()
+            f = factors.prior_factor(world_T_imu, self.noise, first, sigma=self.config.window_anchor_sigma)
+            anchor.add(f)
+            self._ledger.add(f)
         try:
-            self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), p)
+            self.isam.update(anchor, gtsam.Values(), p)
             self._snapshot(None)
             added, deleted = self.isam.marginalizeLeavesWithIndices(leaves)
         except RuntimeError as exc:  # leave the window as it is this time; try again at the next marginalisation

@@ -417,11 +417,12 @@ def test_a_marginalisation_does_not_move_the_estimate(seed):
     """The fixed lag marginalises on iSAM2's Bayes tree at the linearisation point, which leaves the
     linearised system of the remaining variables as it was: the update after the first marginalisation
     (frame 30 of a 30-frame lag) gives the full smoother's online pose to rounding. (A rebuild at the
-    current estimate, as before, relinearised the window and moved it by 1.3-4.0 mm on these seeds.)"""
+    current estimate, as before, relinearised the window and moved it by 1.3-4.0 mm on these seeds.)
+    Without the window's anchor, which is a factor more (it moved this pose by 0.6 mm on seed 0)."""
     d = synthetic.generate(synthetic.preset("small", seed=seed))
     online = {}
     for lag in (0, 30):
-        sm = ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config(fixed_lag=lag))
+        sm = ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config(fixed_lag=lag, window_anchor_sigma=None))
         for frame in frames(d):
             sm.process(frame)
             if frame.k == 31:
@@ -429,6 +430,35 @@ def test_a_marginalisation_does_not_move_the_estimate(seed):
         online[lag] = sm._online[31]
         assert sm.stats["marginalizations"] == (0 if lag == 0 else 1)
     np.testing.assert_allclose(online[30], online[0], atol=1e-6)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_window_anchor_keeps_the_window_determinate_after_a_blind_stretch(seed):
+    """GTSAM 4.3's Cholesky rejects a clique whose equilibrated condition number passes 1/sqrt(eps),
+    6.7e7. A root clique holds the newest pose and its landmarks with all their uncertainty: the
+    absolute one (the drift since the gauge was fixed) and the relative one (stereo, 0.05 px here:
+    fractions of a millimetre), so its condition number is about the square of their ratio. Seven
+    seconds without features (frames 30-99) with 30x the generator's velocity noise (0.9 m/sqrt(s)
+    forward) leave the window's position uncertain by about 0.9 * sqrt(7) = 2.4 m, a ratio of several
+    thousand: without the anchor the marginal factor keeps that uncertainty in the window for good,
+    and the updates after the stretch fail (3-5 recoveries on these seeds); with it the next
+    marginalisations re-fix the gauge at the window's first pose and none fails."""
+    base = synthetic.PRESETS["default"]
+    density = 30 * np.asarray(base.velocity_noise_density)
+    d = synthetic.generate(synthetic.preset("default", seed=seed, frames=160, pixel_sigma=0.05,
+                                            velocity_noise_density=tuple(density), velocity_bias=(0.0,) * 6))
+    noise = NoiseModel(process_noise=tuple(density**2), pixel_sigma=0.05)
+    recoveries = {}
+    for anchor in (True, False):
+        sm = ISAM2Smoother(d.camera, d.initial_world_T_imu, noise,
+                           ISAM2Config(fixed_lag=30, marginalize_every=5,
+                                       window_anchor_sigma=ISAM2Config().window_anchor_sigma if anchor else None))
+        for frame in frames(d):
+            if 30 <= frame.k < 100:
+                frame = Frame(frame.k, frame.t, frame.tau, frame.u, frame.landmark_ids[:0], frame.pixels[:0])
+            sm.process(frame)
+        recoveries[anchor] = sm.stats["recoveries"]
+    assert recoveries[True] == 0 < recoveries[False]
 
 
 def test_the_ledger_holds_the_factors_isam2_holds_after_marginalisations(tiny_drive):
