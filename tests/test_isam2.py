@@ -459,6 +459,9 @@ def test_the_window_anchor_keeps_the_window_determinate_after_a_blind_stretch(se
             sm.process(frame)
         recoveries[anchor] = sm.stats["recoveries"]
     assert recoveries[True] == 0 < recoveries[False]
+    for bad in ((0.1,) * 5, (0.1,) * 5 + (0.0,)):
+        with pytest.raises(ValueError, match="window_anchor_sigma"):
+            ISAM2Config(window_anchor_sigma=bad)
 
 
 def test_the_ledger_holds_the_factors_isam2_holds_after_marginalisations(tiny_drive):
