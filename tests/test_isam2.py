@@ -418,7 +418,7 @@ def test_a_marginalisation_does_not_move_the_estimate(seed):
     linearised system of the remaining variables as it was: the update after the first marginalisation
     (frame 30 of a 30-frame lag) gives the full smoother's online pose to rounding. (A rebuild at the
     current estimate, as before, relinearised the window and moved it by 1.3-4.0 mm on these seeds.)
-    Without the window's anchor, which is a factor more (it moved this pose by 0.6 mm on seed 0)."""
+    The window's anchor is off here: it is one factor more, and it moved this pose by 0.6 mm on seed 0."""
     d = synthetic.generate(synthetic.preset("small", seed=seed))
     online = {}
     for lag in (0, 30):
