@@ -300,15 +300,8 @@ class ISAM2Smoother(GraphFrontEnd):
         leaves = gtsam.KeyList()
         for key in drop:
             leaves.push_back(key)
-        anchor = gtsam.NonlinearFactorGraph()
-        if self.config.window_anchor_sigma is not None:
-            first = old_poses.stop
-            world_T_imu = self.isam.calculateEstimatePose3(X(first)).matrix()
-            f = factors.prior_factor(world_T_imu, self.noise, first, sigma=self.config.window_anchor_sigma)
-            anchor.add(f)
-            self._ledger.add(f)
         try:
-            self.isam.update(anchor, gtsam.Values(), p)
+            self.isam.update(self._anchor(old_poses.stop), gtsam.Values(), p)
             self._snapshot(None)
             added, deleted = self.isam.marginalizeLeavesWithIndices(leaves)
         except RuntimeError as exc:  # leave the window as it is this time; try again at the next marginalisation
@@ -334,6 +327,17 @@ class ISAM2Smoother(GraphFrontEnd):
         for key in drop:
             self._cache.pop(key, None)
         self._held = kept
+
+    def _anchor(self, first: int) -> gtsam.NonlinearFactorGraph:
+        """The window's anchor (``ISAM2Config.window_anchor_sigma``), entered in the ledger: a prior on
+        pose ``first`` at its estimate, or nothing."""
+        graph = gtsam.NonlinearFactorGraph()
+        if self.config.window_anchor_sigma is not None:
+            world_T_imu = self.isam.calculateEstimatePose3(X(first)).matrix()
+            f = factors.prior_factor(world_T_imu, self.noise, first, sigma=self.config.window_anchor_sigma)
+            graph.add(f)
+            self._ledger.add(f)
+        return graph
 
     # -- outputs ---------------------------------------------------------------------------
     def _final_updates(self) -> None:

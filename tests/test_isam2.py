@@ -305,26 +305,33 @@ def test_a_failed_update_that_added_nothing_drops_little(tiny_drive, where):
     assert est.stats["dropped_landmarks"] == 0 and est.stats["landmarks"] == est.stats["landmarks_added"]
 
 
+class _FailsToEstimate(_FailsOnce):
+    """An ISAM2 whose updates pass and whose first ``calculateEstimatePose3`` (of ``key``, if given)
+    raises as GTSAM does for an indeterminate system."""
+
+    def __init__(self, isam, key=None):
+        super().__init__(isam)
+        self.key = key
+
+    def update(self, *args):
+        return self.isam.update(*args)
+
+    def calculateEstimatePose3(self, key):
+        if self.armed and self.key in (None, key):
+            self.armed = False
+            raise RuntimeError("Indeterminant linear system detected while working near variable")
+        return self.isam.calculateEstimatePose3(key)
+
+
 def test_a_failed_back_substitution_is_recovered(tiny_drive):
     """GTSAM can raise when the new pose is computed, after an update that passed (seen with QR on
     0027.npz): the frame had no pose, and the next one failed looking it up. Now the smoother
     recovers as after a failed update, and every frame gets a pose."""
-
-    class FailsToEstimate(_FailsOnce):
-        def update(self, *args):
-            return self.isam.update(*args)
-
-        def calculateEstimatePose3(self, key):
-            if self.armed:
-                self.armed = False
-                raise RuntimeError("Indeterminant linear system detected while working near variable")
-            return self.isam.calculateEstimatePose3(key)
-
     d = tiny_drive
     sm = ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config())
     for frame in frames(d):
         if frame.k == 20:
-            sm.isam = FailsToEstimate(sm.isam)
+            sm.isam = _FailsToEstimate(sm.isam)
         sm.process(frame)
     est = sm.result()
     assert est.stats["recoveries"] == 1 and est.world_T_imu.shape[0] == d.num_frames
@@ -462,6 +469,20 @@ def test_the_window_anchor_keeps_the_window_determinate_after_a_blind_stretch(se
     for bad in ((0.1,) * 5, (0.1,) * 5 + (0.0,)):
         with pytest.raises(ValueError, match="window_anchor_sigma"):
             ISAM2Config(window_anchor_sigma=bad)
+
+
+def test_a_failed_estimate_of_the_anchored_pose_is_a_failed_marginalisation(tiny_drive):
+    """The anchor needs the estimate of the window's new first pose; when GTSAM cannot give it, the
+    marginalisation fails as any other does (recovered, retried at the next one) and the run goes on."""
+    d = tiny_drive
+    sm = ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config(fixed_lag=10, marginalize_every=5))
+    for frame in frames(d):
+        if frame.k == 10:  # the first marginalisation: frame 0 leaves, frame 1 is anchored
+            sm.isam = _FailsToEstimate(sm.isam, key=factors.X(1))
+        sm.process(frame)
+    est = sm.result()
+    assert est.stats["failed_marginalizations"] == 1 == est.stats["recoveries"]
+    assert est.stats["marginalizations"] > 0 and est.world_T_imu.shape[0] == d.num_frames
 
 
 def test_the_ledger_holds_the_factors_isam2_holds_after_marginalisations(tiny_drive):
