@@ -260,7 +260,7 @@ def write_report(out, mc: dict, cfg) -> None:
 
 
 # The keys `matched` sets whatever the configuration says (so a sweep does not vary them for the check).
-MATCHED_KEYS = ("ekf.mode", "ekf.posterior_gate", "ekf.max_landmarks", "isam2.robust_k", "isam2.robust_kernel", "isam2.reprojection_probability", "isam2.reprojection_floor_px",
+MATCHED_KEYS = ("ekf.mode", "ekf.posterior_gate", "ekf.end_failed_tracks", "ekf.max_landmarks", "isam2.robust_k", "isam2.robust_kernel", "isam2.reprojection_probability", "isam2.reprojection_floor_px",
                 "isam2.relinearize_skip", "isam2.relinearize_threshold", "isam2.online_covariance_every", "isam2.fixed_lag")
 
 
@@ -269,7 +269,8 @@ def matched(cfg, num_frames: int):
     disparity/depth gates and one outlier test: an observation of a known landmark whose 4-dof
     residual fails the chi2(4) quantile of ``cfg.ekf.chi2_probability`` is rejected (the EKF's
     innovation test; iSAM2's test of the reprojection at the predicted pose, without its pixel floor;
-    None: neither tests; the EKF's posterior test is off, as the smoother has none; the EKF keeps each
+    None: neither tests; the EKF's posterior test is off, as the smoother has none, and a failed test
+    ends no track, as the smoother's does not; the EKF keeps each
     landmark to its last sighting, as full smoothing does). The tests differ in their covariance: the EKF's holds the joint pose and
     landmark covariance, iSAM2's the landmark's triangulation covariance and one step of process
     noise, so the EKF rejects more (its counts are in the report). Without any test the EKF diverges on
@@ -280,7 +281,7 @@ def matched(cfg, num_frames: int):
     p = cfg.ekf.chi2_probability
     return dataclasses.replace(
         cfg,
-        ekf=dataclasses.replace(cfg.ekf, mode="slam", posterior_gate=False, max_landmarks=None),
+        ekf=dataclasses.replace(cfg.ekf, mode="slam", posterior_gate=False, end_failed_tracks=False, max_landmarks=None),
         isam2=dataclasses.replace(cfg.isam2, robust_k=None, robust_kernel="huber", reprojection_probability=p,
                                   reprojection_floor_px=0.0,
                                   relinearize_skip=1, relinearize_threshold=0.01, fixed_lag=0,

@@ -66,11 +66,11 @@ MODES = ("deadreckon", "mapping", "slam")
 LANDMARK_INITS = ("triangulation", "constant")
 LINEARISATIONS = ("standard", "fej", "invariant")
 STAT_KEYS = ("observations", "observations_used", "gated_disparity_depth", "duplicate_observations", "gated_chi2",
-             "gated_posterior", "behind_camera",
+             "gated_posterior", "behind_camera", "tracks_ended", "ignored_ended_tracks",
              "sightings_before_initialisation", "inconsistent_sightings",
              "landmarks_initialised", "landmarks_reinitialised", "landmarks_retired",
              "numerical_failures")
-_UNSEEN, _ACTIVE, _RETIRED = 0, 1, 2
+_UNSEEN, _ACTIVE, _RETIRED, _ENDED = 0, 1, 2, 3  # _ENDED: retired, and its id's later sightings are ignored
 
 
 @dataclass(frozen=True)
@@ -93,6 +93,16 @@ class EKFConfig:
       it and pull the pose; at the posterior the other observations have fixed the pose. For an inlier
       ``e ~ R S^-1 r`` has covariance ``R - H P+ H^T <= R``, so the test drops one with probability at
       most ``1 - p``: the post-fit residual test of GNSS Kalman filtering, at the innovation gate's ``p``.
+    - ``end_failed_tracks``: a sighting that fails the innovation gate or the posterior test ends its
+      track. The landmark is marginalised at once (what the filter learnt of it stays in the map) and
+      the id's later sightings are ignored (``tracks_ended``, ``ignored_ended_tracks``). A tracker
+      that loses its point can go on under the same id at another one (the course tracker does after
+      each repeated frame, `vislam.core.datasets.repeats`); every later sighting then disagrees with
+      the landmark by about the same offset, so one failure predicts the next, and gated one at a time
+      the sightings that squeeze in pull the pose. An inlier fails with probability at most ``1 - p``
+      per sighting (the gates' own rate), so a true track loses its tail that rarely. VIO filters do
+      the same with a landmark whose chi-square test fails (OpenVINS marginalises a SLAM feature once
+      its update fails more than once).
     - ``retire_after``: frames without an accepted sighting after which a landmark is marginalised (its
       rows and columns dropped, last mean and covariance kept in the map) when the filter is not told
       each landmark's last sighting; ``None`` keeps every landmark.
@@ -116,6 +126,7 @@ class EKFConfig:
     landmark_init_var: float = 5e-3
     chi2_probability: float | None = 0.999
     posterior_gate: bool = True
+    end_failed_tracks: bool = True
     retire_after: int | None = 3
     max_landmarks: int | None = 500
     min_predicted_depth: float = 0.1
@@ -172,7 +183,7 @@ class EKF:
         self.mu = np.asarray(world_T_imu0, dtype=float).copy()
         self.P = invariant.pose_from_right(self.mu, noise.prior_covariance) if self._invariant else noise.prior_covariance
         self._active = np.zeros(0, dtype=np.int64)  # active landmark ids, in state order (SLAM)
-        self._status = np.zeros(0, dtype=np.int8)  # by id: unseen / active / retired
+        self._status = np.zeros(0, dtype=np.int8)  # by id: unseen / active / retired / ended
         self._last_seen = np.zeros(0, dtype=np.int64)
         self._mean = np.zeros((0, 3))
         self._first = np.zeros((0, 3))  # by id: the mean at initialisation (FEJ linearisation point)
@@ -221,10 +232,17 @@ class EKF:
         ok &= ~repeat
         self.stats["duplicate_observations"] += int(np.count_nonzero(repeat))
         status = self._status[ids]
+        ended = ok & (status == _ENDED)
+        self.stats["ignored_ended_tracks"] += int(np.count_nonzero(ended))
+        ok &= ~ended
         active = status == _ACTIVE
         use = active & ok
-        nis, dof, used = self._update(ids[use], z[use]) if use.any() else (0.0, 0, ids[:0])
+        nis, dof, used, failed = self._update(ids[use], z[use]) if use.any() else (0.0, 0, ids[:0], ids[:0])
         self._last_seen[used] = k  # accepted sightings only, as the smoother counts them
+        if self.config.end_failed_tracks and len(failed):
+            self._retire(np.isin(self._active, failed))
+            self._status[failed] = _ENDED
+            self.stats["tracks_ended"] += len(failed)
         new = ok & ~active
         if new.any():
             waiting = np.flatnonzero(new)[~self._initialisation.ready(ids[new], z[new], k)]
@@ -243,14 +261,15 @@ class EKF:
             self._retire(old)
         return nis, dof
 
-    def _update(self, ids: np.ndarray, z: np.ndarray) -> tuple[float, int, np.ndarray]:
-        """The update with the sightings of landmarks in the state: NIS, its dof and the ids used."""
+    def _update(self, ids: np.ndarray, z: np.ndarray) -> tuple[float, int, np.ndarray, np.ndarray]:
+        """The update with the sightings of landmarks in the state: NIS, its dof, the ids used and the
+        ids whose sightings failed the gates (none after a numerical failure)."""
         depth = self.camera.world_to_camera(self.mu, self._mean[ids])[:, 2]
         front = depth > self.config.min_predicted_depth
         self.stats["behind_camera"] += int(np.count_nonzero(~front))
         ids, z = ids[front], z[front]
         if not len(ids):
-            return 0.0, 0, ids
+            return 0.0, 0, ids, ids
         m = self._mean[ids]
         if self._invariant:
             z_hat, H_pose, H_landmark = invariant.jacobians(self.camera, self.mu, m)
@@ -267,12 +286,12 @@ class EKF:
                 inside = keep
         except np.linalg.LinAlgError:
             self.stats["numerical_failures"] += 1  # the frame's update is skipped; the state is untouched
-            return 0.0, 0, ids[:0]
+            return 0.0, 0, ids[:0], ids[:0]
         used = int(np.count_nonzero(keep))
         self.stats["observations_used"] += used
         self.stats["gated_chi2"] += len(keep) - int(np.count_nonzero(inside))
         self.stats["gated_posterior"] += int(np.count_nonzero(inside)) - used
-        return nis, 4 * used, ids[keep]
+        return nis, 4 * used, ids[keep], ids[~keep]
 
     def _joint_update(self, ids, z, r, H_pose, H_landmark) -> tuple[float, np.ndarray, np.ndarray]:
         """The joint update with the rows that pass the innovation gate and then the posterior test

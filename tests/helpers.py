@@ -67,14 +67,16 @@ def random_covariance(rng, D):
 
 class DenseJointEKF:
     """Reference: the textbook joint EKF that keeps every landmark, dense ``H`` over the whole state,
-    ``K = P H^T S^-1`` by a dense solve; the same gates (the innovation gate, then the posterior test)
-    and triangulation as the filter under test."""
+    ``K = P H^T S^-1`` by a dense solve; the same gates (the innovation gate, then the posterior test),
+    the same end of a track that fails them (its landmark stays, never updated again: what
+    marginalising it leaves of the rest) and triangulation as the filter under test."""
 
     def __init__(self, camera, world_T_imu0, noise: NoiseModel, config: EKFConfig):
         self.camera, self.noise, self.config = camera, noise, config
         self.mu, self.P = world_T_imu0.copy(), noise.prior_covariance
         self.m = np.zeros((0, 3))
         self.slot: dict[int, int] = {}
+        self.ended: set[int] = set()
         self.poses = []
 
     def process(self, frame: Frame):
@@ -87,11 +89,12 @@ class DenseJointEKF:
             self.P[:6, :6] += self.noise.W(frame.tau)
         var = self.noise.pixel_sigma**2
         ok = self.camera.valid(frame.pixels, self.noise.min_disparity, self.noise.max_depth)
+        ok &= np.array([i not in self.ended for i in frame.landmark_ids], dtype=bool)
         known = np.array([i in self.slot for i in frame.landmark_ids], dtype=bool)
         ids, z = frame.landmark_ids[ok & known], frame.pixels[ok & known]
         slots = np.array([self.slot[i] for i in ids], dtype=np.int64)
         front = self.camera.world_to_camera(self.mu, self.m[slots])[:, 2] > self.config.min_predicted_depth
-        slots, z = slots[front], z[front]
+        slots, z, ids = slots[front], z[front], ids[front]
         if len(slots):
             z_hat, H_pose, H_landmark = self.camera.jacobians(self.mu, self.m[slots])
             H, r = dense_h(H_pose, H_landmark, upd.landmark_rows(slots), D), (z - z_hat)
@@ -112,6 +115,8 @@ class DenseJointEKF:
             self.P = self.P - K @ S @ K.T
             self.P = 0.5 * (self.P + self.P.T)
             break
+        if len(slots) and self.config.end_failed_tracks:
+            self.ended.update(int(i) for i in ids[~keep])
         new = ok & ~known
         for i, zi in zip(frame.landmark_ids[new], frame.pixels[new]):
             m, cov, Hx = self.camera.triangulate(self.mu, zi[None], var)
@@ -173,3 +178,24 @@ def with_lag(clean: Observations, repeated: set[int]) -> Observations:
                 rows.append((k, lid, own[k - lag]))
     k, lid, px = zip(*rows)
     return Observations.from_triplets(clean.frame_ptr.size - 1, np.array(k), np.array(lid), np.array(px))
+
+
+def with_jumps(dataset, fraction: float, rng) -> Observations:
+    """A tracker that jumps to another point: for ``fraction`` of the landmarks seen in 6 frames or
+    more, the rows after a frame j in the middle of the track follow the point on the same ray from the
+    camera at j, 10-30% nearer or farther, with the row's own pixel noise. The track does not move in
+    the image at j and drifts from its landmark's prediction with the parallax after it, so some of its
+    sightings pass the gates (the course tracker's tracks after a repeated frame, README)."""
+    obs, cam = dataset.observations, dataset.camera
+    frames, ids, z = obs.frames_of_rows(), obs.landmark_ids, obs.pixels.copy()
+    tracks = [lid for lid in np.unique(ids) if np.count_nonzero(ids == lid) >= 6]
+    for lid in rng.choice(tracks, size=int(round(fraction * len(tracks))), replace=False):
+        rows = np.flatnonzero(ids == lid)
+        j = frames[rows[len(rows) // 2]]
+        centre = (dataset.gt_world_T_imu[j] @ cam.imu_T_cam)[:3, 3]
+        m = dataset.gt_landmarks[lid]
+        other = centre + (m - centre) * (1 + rng.choice([-1, 1]) * rng.uniform(0.1, 0.3))
+        for r in rows[frames[rows] > j]:
+            T = dataset.gt_world_T_imu[frames[r]]
+            z[r] += cam.project(T, other) - cam.project(T, m)
+    return Observations(obs.frame_ptr, ids, z)

@@ -195,10 +195,13 @@ def test_the_monte_carlo_bounds_catch_a_1_7x_overconfident_ekf(monkeypatch):
 def test_two_sightings_make_the_invariant_ekf_consistent_at_60_m(sightings):
     """The default 400-frame drive, landmarks to 60 m, seeds 0..9 (N = 10, bounds as above): started at
     the Gauss-Newton point of its first two sightings, the invariant EKF's ANEES is inside (measured:
-    5.53). Started from one triangulation (``init_sightings = 1``, the default) it is outside (8.91):
-    the test can fail, on the fault it is about."""
+    5.53). Started from one triangulation (``init_sightings = 1``, the default) it is outside (8.92):
+    the test can fail, on the fault it is about. Both with ``end_failed_tracks`` off: ending the
+    tracks whose one-triangulation start later fails the gates hides part of that fault (8.05, inside
+    by a hair; 5.26 from two sightings)."""
     cfg = config.resolve()
-    cfg = dataclasses.replace(cfg, noise=dataclasses.replace(cfg.noise, init_sightings=sightings))
+    cfg = dataclasses.replace(cfg, noise=dataclasses.replace(cfg.noise, init_sightings=sightings),
+                              ekf=dataclasses.replace(cfg.ekf, end_failed_tracks=False))
     mc = consistency.monte_carlo(cfg, MC_RUNS, jobs=2, variants=("invariant",))
     lo, hi = mc["bounds"]
     inside = lo <= mc["summary"]["invariant"]["anees_mean"] <= hi

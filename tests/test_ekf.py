@@ -3,11 +3,13 @@ retirement and accuracy on synthetic drives."""
 
 from __future__ import annotations
 
+import dataclasses
 from unittest import mock
 
 import numpy as np
 import pytest
-from helpers import DenseJointEKF, ate, make_frame, run
+from helpers import DenseJointEKF, ate, make_frame, run, with_jumps
+from vislam.bench import metrics
 from vislam.core import se3
 from vislam.core.datasets import synthetic
 from vislam.core.estimation import NoiseModel, frames
@@ -33,7 +35,7 @@ def test_marginalised_filter_equals_dense_joint_ekf(small_drive):
     assert np.abs(ekf.world_T_imu - np.array(reference.poses)).max() < 1e-9
     # the filter's own no-retirement mode is the same dense filter
     kept = run(data, retire_after=None, chi2_probability=config.chi2_probability)
-    assert kept.stats["landmarks_retired"] == 0
+    assert kept.stats["landmarks_retired"] == kept.stats["tracks_ended"]  # only a track that failed the gates left
     assert np.abs(kept.world_T_imu - ekf.world_T_imu).max() < 1e-9
     # active landmarks at the end are the joint EKF's too
     final = [i for i in ekf.landmark_ids if i in data.observations.frame(data.num_frames - 1)[0]]
@@ -60,6 +62,7 @@ def test_landmarks_seen_again_stay_one_variable_and_equal_the_dense_joint_ekf(sm
     assert np.abs(est.world_T_imu - np.array(reference.poses)).max() < 1e-9
     last, first = data.last_sightings(), np.full(data.num_landmarks, data.num_frames)
     open_ids = est.landmark_ids[last[est.landmark_ids] == data.num_frames - 1]  # a retired one keeps its last mean
+    open_ids = open_ids[~np.isin(open_ids, list(reference.ended))]  # so does one whose track ended
     np.testing.assert_allclose(est.landmarks[np.searchsorted(est.landmark_ids, open_ids)],
                                reference.m[[reference.slot[i] for i in open_ids]], atol=1e-8)
     ids = data.observations.landmark_ids
@@ -152,7 +155,7 @@ def test_posterior_test_drops_an_outlier_the_innovation_gate_lets_through():
     noise = NoiseModel(process_noise=(1.0, 1.0, 1.0, 0.01, 0.01, 0.01))
     ids = np.arange(8)
 
-    def run_frames(second, config=EKFConfig()):
+    def run_frames(second, config=EKFConfig(end_failed_tracks=False)):
         ekf = EKF(camera, np.eye(4), noise, config)
         ekf.process(make_frame(0, ids, z))
         ekf.process(second)
@@ -164,10 +167,65 @@ def test_posterior_test_drops_an_outlier_the_innovation_gate_lets_through():
     without_row = run_frames(make_frame(1, ids[1:], z[1:]))
     np.testing.assert_allclose(tested.mu, without_row.mu, atol=1e-12)
     np.testing.assert_allclose(tested.P, without_row.P, atol=1e-12)
-    untested = run_frames(make_frame(1, ids, shifted), EKFConfig(posterior_gate=False))
+    untested = run_frames(make_frame(1, ids, shifted), EKFConfig(posterior_gate=False, end_failed_tracks=False))
     assert untested.stats["gated_posterior"] == 0 and untested.stats["observations_used"] == 8
     shift = [np.linalg.norm(se3.log(e.mu)) for e in (tested, untested)]
     assert shift[0] < 1e-9 < 1e-3 < shift[1]  # the outlier moved the untested filter's pose
+
+
+def test_a_sighting_that_fails_the_gates_ends_its_track():
+    """`EKFConfig.end_failed_tracks`: the setting of the test above. Landmark 0's sighting fails the
+    posterior test at frame 1, so its landmark leaves the state there (the rest of the state is that
+    of the filter that never had the row) and its sighting at frame 2, back at its own point, is
+    ignored. Without the rule that sighting is used."""
+    rng = np.random.default_rng(0)
+    q = np.column_stack([rng.uniform(-3, 3, 8), rng.uniform(-1, 1, 8), rng.uniform(8, 15, 8)])
+    z = camera.project_camera(q)
+    shifted = z.copy()
+    shifted[0, [0, 2]] += 10.0
+    noise = NoiseModel(process_noise=(1.0, 1.0, 1.0, 0.01, 0.01, 0.01))
+    ids = np.arange(8)
+
+    def run_frames(config, *later):
+        ekf = EKF(camera, np.eye(4), noise, config)
+        for frame in (make_frame(0, ids, z), make_frame(1, ids, shifted)) + later:
+            ekf.process(frame)
+        return ekf
+
+    ended = run_frames(EKFConfig())
+    assert ended.stats["tracks_ended"] == 1 and ended.stats["landmarks_retired"] == 1
+    kept = run_frames(EKFConfig(end_failed_tracks=False))
+    rows = np.r_[0:6, 9:30]  # all but landmark 0's rows
+    np.testing.assert_allclose(ended.P, kept.P[np.ix_(rows, rows)], atol=1e-12)
+    np.testing.assert_allclose(ended.mu, kept.mu, atol=1e-12)
+    again = make_frame(2, ids, z)
+    ended, kept = run_frames(EKFConfig(), again), run_frames(EKFConfig(end_failed_tracks=False), again)
+    assert ended.stats["ignored_ended_tracks"] == 1 and ended.stats["observations_used"] == 7 + 7
+    assert kept.stats["ignored_ended_tracks"] == 0 and kept.stats["observations_used"] == 7 + 8
+    assert 0 in ended.result().landmark_ids  # the map keeps what the filter learnt of it
+
+
+@pytest.mark.slow
+def test_ending_failed_tracks_pays_when_the_tracker_jumps():
+    """A tracker that jumps to another point on the same ray (`helpers.with_jumps`, 30% of the tracks
+    of the small drive, halfway along each) leaves tracks that drift from their landmark with the
+    parallax; gated one sighting at a time, those that pass pull the pose. Run as the bench runs it
+    (each landmark kept to its last sighting, 4-DoF ATE), ending a track at its first failure must
+    give a smaller ATE on every seed of 0-4: were the rule no better than chance, all five would come
+    out smaller with probability 2^-5 = 3% (a sign test). Measured: 0.052 against 0.060 m on average;
+    on the drive without jumps 0.036 against 0.037 m. (With ``retire_after`` instead of the last
+    sightings, and the unaligned error, seed 0 goes the other way: 0.113 against 0.097 m; the mean is
+    0.087 against 0.096 m.)"""
+    ates = {True: [], False: []}
+    for seed in range(5):
+        d = synthetic.generate(synthetic.preset("small", seed=seed))
+        d = dataclasses.replace(d, observations=with_jumps(d, 0.3, np.random.default_rng(seed)))
+        for end in ates:
+            ekf = EKF(d.camera, d.initial_world_T_imu, NoiseModel(), EKFConfig(end_failed_tracks=end), d.last_sightings())
+            for frame in frames(d):
+                ekf.process(frame)
+            ates[end].append(metrics.ate(ekf.result().world_T_imu, d.gt_world_T_imu, "4dof"))
+    assert all(a < b for a, b in zip(ates[True], ates[False])), ates
 
 
 def test_retired_landmark_seen_again_is_reinitialised():
@@ -218,7 +276,8 @@ def test_modes(small_drive):
     s = slam.stats
     assert all(isinstance(v, int) for v in s.values())
     assert s["observations"] == (s["observations_used"] + s["gated_disparity_depth"] + s["gated_chi2"] + s["gated_posterior"]
-                                 + s["behind_camera"] + s["landmarks_initialised"] + s["landmarks_reinitialised"])
+                                 + s["behind_camera"] + s["ignored_ended_tracks"] + s["landmarks_initialised"]
+                                 + s["landmarks_reinitialised"])
     assert len(slam.landmark_ids) == s["landmarks_initialised"]
     assert slam.pose_cov.shape == (small_drive.num_frames, 6, 6)
     assert all(len(v) == small_drive.num_frames for v in slam.per_frame.values())
