@@ -100,7 +100,8 @@ def robust_note(config: dict, calibrated: bool = False) -> str:
         f"disparity/depth gates (disparity > {noise.get('min_disparity')} px, depth <= {noise.get('max_depth')} m). "
         "They differ in outlier handling, because a filter cannot revisit an observation: the EKF rejects an "
         + (f"observation whose 4-dof innovation d² exceeds the χ²(4) {p} quantile"
-           + (" or whose residual at the updated estimate does, against the pixel noise, " if ekf.get("posterior_gate") else ", ")
+           + (" or whose residual at the updated estimate does, against the pixel noise," if ekf.get("posterior_gate") else "")
+           + (" and ends that landmark's track (the id's later sightings are ignored), " if ekf.get("end_failed_tracks") else ", ")
            if p is not None else "no observation by its innovation, ")
         + "while iSAM2 "
         + (f"downweights with a {kernel} kernel (k = {k} on the whitened residual) " if k is not None else "uses no robust kernel ")

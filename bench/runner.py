@@ -117,10 +117,10 @@ GATED_WARNING = 0.2  # fraction of observations rejected by an outlier gate that
 
 
 def warn_if_gated(name: str, backend: str, stats: dict) -> None:
-    """One warning when an outlier gate rejects a large share of the observations (a too-tight noise model);
-    the EKF's sightings of the tracks its gates ended count as rejected."""
-    gated = sum(stats.get(key, 0) for key in ("gated_chi2", "gated_posterior", "gated_reprojection", "ignored_ended_tracks"))
-    total = stats.get("observations", 0)
+    """One warning when an outlier gate rejects a large share of the observations it sees (a too-tight
+    noise model); the EKF's gates do not see the sightings of the tracks they ended (`EKFConfig.end_failed_tracks`)."""
+    gated = stats.get("gated_chi2", 0) + stats.get("gated_posterior", 0) + stats.get("gated_reprojection", 0)
+    total = stats.get("observations", 0) - stats.get("ignored_ended_tracks", 0)
     if total and gated / total > GATED_WARNING:
         log.warning("%s %s: the outlier gate rejected %.0f%% of the observations; the noise model looks too tight "
                     "for this data (fit one with vislam calibrate)", name, backend, 100 * gated / total)

@@ -88,7 +88,7 @@ def test_bench_is_a_library_call(tmp_path):
     assert not (tmp_path / "twice").exists()
 
 
-def test_the_reports_outlier_note_says_whether_the_ekf_tests_its_posterior_residuals():
+def test_the_reports_outlier_note_says_whether_the_ekf_tests_its_posterior_residuals_and_ends_tracks():
     from vislam.bench import report
 
     base = {"ekf": {"chi2_probability": 0.999}, "isam2": {"robust_k": 2.8, "reprojection_probability": 0.999,
@@ -96,3 +96,6 @@ def test_the_reports_outlier_note_says_whether_the_ekf_tests_its_posterior_resid
     on = report.robust_note({**base, "ekf": {**base["ekf"], "posterior_gate": True}})
     off = report.robust_note({**base, "ekf": {**base["ekf"], "posterior_gate": False}})
     assert "residual at the updated estimate" in on and "residual at the updated estimate" not in off
+    ends = report.robust_note({**base, "ekf": {**base["ekf"], "posterior_gate": True, "end_failed_tracks": True}})
+    assert "ends that landmark's track" in ends and "ends that landmark's track" not in on
+    assert "pixel noise, and ends" in ends and "quantile, while iSAM2" in off
