@@ -128,7 +128,7 @@ def test_the_checks_matched_configuration_sets_the_keys_it_claims():
     from vislam.bench import config, consistency
 
     base = config.resolve()
-    changed = {"ekf.mode": "mapping", "ekf.posterior_gate": True, "ekf.max_landmarks": 7, "isam2.robust_k": 9.0, "isam2.robust_kernel": "geman-mcclure",
+    changed = {"ekf.mode": "mapping", "ekf.posterior_gate": True, "ekf.end_failed_tracks": False, "ekf.max_landmarks": 7, "isam2.robust_k": 9.0, "isam2.robust_kernel": "geman-mcclure",
                "isam2.reprojection_probability": 0.5,
                "isam2.reprojection_floor_px": 3.0, "isam2.relinearize_skip": 7, "isam2.relinearize_threshold": 0.7,
                "isam2.online_covariance_every": 3, "isam2.fixed_lag": 30}
@@ -137,6 +137,7 @@ def test_the_checks_matched_configuration_sets_the_keys_it_claims():
         assert consistency.matched(sweep.configure(base, {key: value}), 100) == consistency.matched(base, 100), key
     assert consistency.matched(sweep.configure(base, {"isam2.robust_k": 9.0}), 100) != sweep.configure(base, {"isam2.robust_k": 9.0})
     assert base.ekf.posterior_gate and not consistency.matched(base, 100).ekf.posterior_gate
+    assert base.ekf.end_failed_tracks and not consistency.matched(base, 100).ekf.end_failed_tracks
 
 
 def test_a_rewritten_data_file_gives_new_keys(tmp_path):
