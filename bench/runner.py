@@ -122,7 +122,7 @@ def warn_if_gated(name: str, backend: str, stats: dict) -> None:
     gated = stats.get("gated_chi2", 0) + stats.get("gated_posterior", 0) + stats.get("gated_reprojection", 0)
     total = stats.get("observations", 0) - stats.get("ignored_ended_tracks", 0)
     if total and gated / total > GATED_WARNING:
-        log.warning("%s %s: the outlier gate rejected %.0f%% of the observations; the noise model looks too tight "
+        log.warning("%s %s: the outlier gate rejected %.0f%% of the observations it tested; the noise model looks too tight "
                     "for this data (fit one with vislam calibrate)", name, backend, 100 * gated / total)
 
 

@@ -185,7 +185,7 @@ def with_jumps(dataset, fraction: float, rng) -> Observations:
     more, the rows after a frame j in the middle of the track follow the point on the same ray from the
     camera at j, 10-30% nearer or farther, with the row's own pixel noise. The track does not move in
     the image at j and drifts from its landmark's prediction with the parallax after it, so some of its
-    sightings pass the gates (the course tracker's tracks after a repeated frame, README)."""
+    sightings pass the gates (a model of the course tracker's tracks after a repeated frame, README)."""
     obs, cam = dataset.observations, dataset.camera
     frames, ids, z = obs.frames_of_rows(), obs.landmark_ids, obs.pixels.copy()
     tracks = [lid for lid in np.unique(ids) if np.count_nonzero(ids == lid) >= 6]
