@@ -39,8 +39,8 @@ def real_file(name: str) -> Path:
     return path
 
 
-def run(dataset, noise=NoiseModel(), config=None, **fields):
-    ekf = EKF(dataset.camera, dataset.initial_world_T_imu, noise, config or EKFConfig(**fields))
+def run(dataset, noise=NoiseModel(), config=None, last_sightings=None, **fields):
+    ekf = EKF(dataset.camera, dataset.initial_world_T_imu, noise, config or EKFConfig(**fields), last_sightings)
     for frame in frames(dataset):
         ekf.process(frame)
     return ekf.result()

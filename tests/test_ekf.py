@@ -221,10 +221,8 @@ def test_ending_failed_tracks_pays_when_the_tracker_jumps():
         d = synthetic.generate(synthetic.preset("small", seed=seed))
         d = dataclasses.replace(d, observations=with_jumps(d, 0.3, np.random.default_rng(seed)))
         for end in ates:
-            ekf = EKF(d.camera, d.initial_world_T_imu, NoiseModel(), EKFConfig(end_failed_tracks=end), d.last_sightings())
-            for frame in frames(d):
-                ekf.process(frame)
-            ates[end].append(metrics.ate(ekf.result().world_T_imu, d.gt_world_T_imu, "4dof"))
+            est = run(d, config=EKFConfig(end_failed_tracks=end), last_sightings=d.last_sightings())
+            ates[end].append(metrics.ate(est.world_T_imu, d.gt_world_T_imu, "4dof"))
     assert all(a < b for a, b in zip(ates[True], ates[False])), ates
 
 
