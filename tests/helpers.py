@@ -188,7 +188,7 @@ def with_jumps(dataset, fraction: float, rng) -> Observations:
     sightings pass the gates (a model of the course tracker's tracks after a repeated frame, README)."""
     obs, cam = dataset.observations, dataset.camera
     frames, ids, z = obs.frames_of_rows(), obs.landmark_ids, obs.pixels.copy()
-    tracks = [lid for lid in np.unique(ids) if np.count_nonzero(ids == lid) >= 6]
+    tracks = np.flatnonzero(np.bincount(ids) >= 6)
     for lid in rng.choice(tracks, size=int(round(fraction * len(tracks))), replace=False):
         rows = np.flatnonzero(ids == lid)
         j = frames[rows[len(rows) // 2]]

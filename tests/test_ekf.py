@@ -213,7 +213,8 @@ def test_ending_failed_tracks_pays_when_the_tracker_jumps():
     (each landmark kept to its last sighting, 4-DoF ATE), ending a track at its first failure must
     give a smaller ATE on every seed of 0-4: were the rule no better than chance, all five would come
     out smaller with probability 2^-5 = 3% (a sign test). Measured: 0.052 against 0.060 m on average;
-    on the drive without jumps 0.036 against 0.037 m. (With ``retire_after`` instead of the last
+    on the drive without jumps 0.036 against 0.037 m, where seeds 0 and 3 come out larger, so the
+    assertion fails without the fault it is about. (With ``retire_after`` instead of the last
     sightings, and the unaligned error, seed 0 goes the other way: 0.113 against 0.097 m; the mean is
     0.087 against 0.096 m.)"""
     ates = {True: [], False: []}
