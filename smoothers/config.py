@@ -26,7 +26,7 @@ class ISAM2Config:
     """
 
     relinearize_threshold: float = 0.1
-    relinearize_skip: int = 10
+    relinearize_skip: int = 10  # frames between iSAM2's relinearisation checks of every variable
     factorization: str = "CHOLESKY"  # or "QR"
     robust_kernel: str = "huber"  # or "geman-mcclure"
     robust_k: float | None = 2.8
@@ -56,11 +56,16 @@ class ISAM2Config:
     # held it and raised the synthetic ATE by up to 75% at a 30-frame lag. Window covariances are
     # then those of a window known to the anchor's uncertainty.
     window_anchor_sigma: tuple[float, ...] | None = (0.1, 0.1, 0.1, 0.01, 0.01, 0.01)
-    # When a landmark seen in this frame sits farther than this (m) from its linearisation point after
-    # the update, relinearise at once (a second, forced update) instead of waiting for the skip: a
-    # far landmark triangulated from one noisy disparity otherwise jumps by tens of metres on a stale
-    # linearisation, can land behind the cameras and drag the poses. None = plain iSAM2.
-    relinearize_landmark_m: float | None = 1.0
+    # A landmark seen in the frame whose estimate lies farther from its linearisation point than this
+    # times its distance from the camera is relinearised in the next update (the next frame's, or this
+    # frame's marginalisation) instead of waiting for the skip. Its move turns the ray to it by up to
+    # that angle (rad), and iSAM2 relinearises a pose whose rotation moves `relinearize_threshold`
+    # (0.1 rad), hence the same default. A far landmark triangulated from one noisy disparity otherwise
+    # jumps by tens of metres on a stale linearisation, can land behind the cameras and drag the
+    # poses. One update per frame still: a second update in the same frame (the rule before this one)
+    # was no more accurate and twice as slow (README, "Relinearising a landmark that jumps"). None =
+    # plain iSAM2.
+    relinearize_landmark_angle: float | None = 0.1
     final_updates: int = 2  # extra forced-relinearisation iSAM2 updates in result(), 0 = none
     # Every this many frames, the online marginal covariance of the new pose (right after its update,
     # in Estimate.pose_cov, NaN on the other frames): what the EKF's pose covariance should match.
@@ -92,7 +97,7 @@ class ISAM2Config:
             raise ValueError(f"fixed_lag must be at least 2 frames (or 0: full smoothing), got {lag!r}")
         if self.robust_kernel not in ROBUST_KERNELS:
             raise ValueError(f"robust_kernel must be one of {', '.join(ROBUST_KERNELS)}, got {self.robust_kernel!r}")
-        for name in ("robust_k", "relinearize_landmark_m", "landmark_prior_scale"):
+        for name in ("robust_k", "relinearize_landmark_angle", "landmark_prior_scale"):
             positive_or_none(name)
         anchor = self.window_anchor_sigma
         if anchor is not None and not (len(anchor) == 6 and all(isinstance(v, (int, float)) and v > 0 for v in anchor)):
@@ -111,7 +116,7 @@ class ISAM2Config:
     def isam2_params(self) -> gtsam.ISAM2Params:
         p = gtsam.ISAM2Params()
         p.setRelinearizeThreshold(self.relinearize_threshold)
-        p.relinearizeSkip = self.relinearize_skip
+        p.relinearizeSkip = 1  # the smoother counts frames (ISAM2Smoother._update_params)
         p.setFactorization(self.factorization.upper())
         return p
 

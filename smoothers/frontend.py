@@ -43,7 +43,7 @@ COUNTERS = (
     "dropped_factors",  # stereo factors removed by recoveries
     "dropped_landmarks",
     "dropped_degenerate",  # of which: behind every camera observing them when a rebuild was needed
-    "forced_relinearizations",  # extra updates, see ISAM2Config.relinearize_landmark_m
+    "jumped_landmarks",  # landmarks relinearised in the next update, see ISAM2Config.relinearize_landmark_angle
     "recoveries",  # failed updates recovered by dropping factors and rebuilding
     "last_resort_rebuilds",  # recoveries that kept only the pose chain
     "window_restarts",  # fixed lag: last resorts whose marginal factors were indeterminate (see ISAM2Smoother._recover)

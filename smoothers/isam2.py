@@ -47,7 +47,8 @@ class ISAM2Smoother(GraphFrontEnd):
         self._online: list[np.ndarray] = []
         self._online_cov: dict[int, np.ndarray] = {}  # frame -> 6x6 [dp; dtheta], ISAM2Config.online_covariance_every
         self._held: gtsam.KeyList | None = None  # all keys, for noRelinKeys (None = rebuild lazily)
-        self._per_frame.update({"forced_relinearization": [], "variables_relinearized": [], "variables_reeliminated": [], "live_factors": []})
+        self._jumped: list[int] = []  # keys to relinearise in the next update (`_jumped_landmarks`)
+        self._per_frame.update({"jumped_landmarks": [], "variables_relinearized": [], "variables_reeliminated": [], "live_factors": []})
 
     # -- estimates -------------------------------------------------------------------------
     def _pose_estimate(self, k: int) -> np.ndarray:
@@ -79,42 +80,22 @@ class ISAM2Smoother(GraphFrontEnd):
             self._landmarks[lid] = k
         self.stats["factors_added"] += len(stereo)
         result = None
+        params = self._update_params(regular=k % self.config.relinearize_skip == 0)
         try:
-            result = self.isam.update(graph, values)
+            result = self.isam.update(graph, values, params)
             if self._held is not None:
                 for key in values.keys():
                     self._held.push_back(key)
         except RuntimeError as exc:
             self._recover(exc, k, start, values)
-        forced = False
-        limit = self.config.relinearize_landmark_m
-        if result is not None and limit is not None and stereo:
-            delta = self.isam.getDelta()
-            lids = {lid for lid, _ in stereo if lid in self._landmarks}
-            far = [L(lid) for lid in lids if np.linalg.norm(delta.at(L(lid))) > limit]
-            if far:
-                # Relinearise these landmarks only: every other key is held (noRelinKeys).
-                forced = True
-                self.stats["forced_relinearizations"] += 1
-                held = self._held_keys()
-                for key in far:
-                    held.remove(key)
-                p = gtsam.ISAM2UpdateParams()
-                p.force_relinearize = True
-                p.noRelinKeys = held
-                try:
-                    result = self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), p)
-                except RuntimeError as exc:
-                    result = None
-                    self._recover(exc, k, self._ledger.next_index, None)
-                for key in far:
-                    held.push_back(key)
-        self._per_frame["forced_relinearization"].append(forced)
         self._per_frame["variables_relinearized"].append(result.getVariablesRelinearized() if result else -1)
         self._per_frame["variables_reeliminated"].append(result.getVariablesReeliminated() if result else -1)
         world_T_imu = self._new_pose(k, values)
         self._cache[X(k)] = world_T_imu
         self._online.append(world_T_imu)
+        self._jumped = self._jumped_landmarks(world_T_imu, [lid for lid, _ in stereo]) if result is not None else []
+        self._per_frame["jumped_landmarks"].append(len(self._jumped))
+        self.stats["jumped_landmarks"] += len(self._jumped)
         every = self.config.online_covariance_every
         if every is not None and k % every == 0:
             try:
@@ -137,6 +118,37 @@ class ISAM2Smoother(GraphFrontEnd):
             return self.isam.calculateEstimatePose3(X(k)).matrix()
         except RuntimeError:
             return self._cache[X(k)]
+
+    def _jumped_landmarks(self, world_T_imu: np.ndarray, lids: list[int]) -> list[int]:
+        """Keys of the landmarks ``lids`` (seen in this frame) whose estimate lies farther from their
+        linearisation point than ``relinearize_landmark_angle`` times their distance from the camera."""
+        angle = self.config.relinearize_landmark_angle
+        keys = [L(lid) for lid in set(lids) if lid in self._landmarks]
+        if angle is None or not keys:
+            return []
+        delta = self.isam.getDelta()
+        moved = np.array([np.linalg.norm(delta.at(key)) for key in keys])
+        points = np.array([self.isam.calculateEstimatePoint3(key) for key in keys])
+        distance = np.linalg.norm(self.camera.world_to_camera(world_T_imu, points), axis=1)
+        return [key for key, jump in zip(keys, moved > angle * distance) if jump]
+
+    def _update_params(self, regular: bool) -> gtsam.ISAM2UpdateParams:
+        """The relinearisation of the next update. On a frame where it is ``regular`` (every
+        ``relinearize_skip``-th), iSAM2's own check: every variable past ``relinearize_threshold``.
+        Otherwise only the landmarks that jumped in the last update (`_jumped_landmarks`): every
+        other key is held (``noRelinKeys``, which the parameters copy). GTSAM's ``relinearizeSkip``
+        is 1, so that the smoother's extra updates (marginalisations) do not shift the schedule."""
+        p = gtsam.ISAM2UpdateParams()
+        jumped, self._jumped = self._jumped, []
+        if regular:
+            return p
+        held = self._held_keys()
+        for key in jumped:
+            held.remove(key)
+        p.noRelinKeys = held
+        for key in jumped:
+            held.push_back(key)
+        return p
 
     def _held_keys(self) -> gtsam.KeyList:
         """Every key of the ISAM2 object (kept incrementally; rebuilt after a rebuild)."""
@@ -183,8 +195,7 @@ class ISAM2Smoother(GraphFrontEnd):
 
         Each attempt drops what the error blames: the landmark GTSAM names; else (a pose, or no key)
         the stereo factors of the frame being added (ledger index ``start`` on); else, when the
-        failure comes from an update that added nothing (forced relinearisation, final updates,
-        marginalisation), the landmarks seen in the newest frame. Degenerate landmarks go too. Only
+        failure comes from an update that added nothing (final updates, marginalisation), the landmarks seen in the newest frame. Degenerate landmarks go too. Only
         when every attempt fails is the pose chain all that is kept (``last_resort_rebuilds``). The
         pose chain alone is determinate unless the fixed lag's marginal factors are not (they can
         leave a landmark without information); then the window restarts (`_restart_window`)."""
@@ -294,7 +305,7 @@ class ISAM2Smoother(GraphFrontEnd):
         marked = gtsam.KeyList()
         for key in near:
             marked.push_back(key)
-        p = gtsam.ISAM2UpdateParams()
+        p = self._update_params(regular=False)  # (relinearises what jumped in this frame's update)
         p.constrainedKeys = order
         p.extraReelimKeys = marked
         leaves = gtsam.KeyList()

@@ -285,26 +285,53 @@ class _FailsOnce:
         return getattr(self.isam, name)
 
 
-@pytest.mark.parametrize("where", ["final update", "forced relinearisation"])
-def test_a_failed_update_that_added_nothing_drops_little(tiny_drive, where):
-    """A failure in an update that adds no factor (result()'s final updates, a forced relinearisation)
-    is rebuilt at the cached estimates: no landmark is lost, and the pose chain alone is never all
-    that is left. (It used to delete every landmark.)"""
+def test_a_failed_update_that_added_nothing_drops_little(tiny_drive):
+    """A failure in an update that adds no factor (result()'s final updates) is rebuilt at the cached
+    estimates: no landmark is lost, and the pose chain alone is never all that is left. (It used to
+    delete every landmark.)"""
     d = tiny_drive
-    sm = ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config(relinearize_landmark_m=1e-9))
-    for frame in frames(d):
-        if where == "forced relinearisation" and frame.k == d.num_frames - 1:
-            sm.isam = _FailsOnce(sm.isam, skip=1)  # the frame's own update passes, the forced one fails
-        sm.process(frame)
-    if where == "final update":
-        sm.isam = _FailsOnce(sm.isam)
+    sm = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config()), d)
+    sm.isam = _FailsOnce(sm.isam)
     est = sm.result()
-    if where == "forced relinearisation":
-        assert est.per_frame["forced_relinearization"][-1]
     assert est.stats["recoveries"] == 1 and est.stats["last_resort_rebuilds"] == 0
     assert est.stats["dropped_landmarks"] == 0 and est.stats["landmarks"] == est.stats["landmarks_added"]
 
 
+class _CountsUpdates(_FailsOnce):
+    """An ISAM2 that counts its updates."""
+
+    def __init__(self, isam):
+        super().__init__(isam)
+        self.updates = 0
+
+    def update(self, *args):
+        self.updates += 1
+        return self.isam.update(*args)
+
+
+def test_a_landmark_that_jumped_is_relinearised_in_the_next_update_and_nothing_else(tiny_drive):
+    """``ISAM2Config.relinearize_landmark_angle``, with one iSAM2 update per frame: the landmarks that
+    moved past the angle in frame k's update take their estimate as linearisation point in frame
+    k+1's update, and every other variable keeps its own (frame k+1 is no relinearisation frame of
+    ``relinearize_skip``). A small angle, so that many jump."""
+    d = tiny_drive
+    sm = ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config(relinearize_landmark_angle=0.01))
+    counter = sm.isam = _CountsUpdates(sm.isam)
+    for frame in frames(d):
+        if frame.k == 13:
+            jumped = set(sm._jumped)
+            estimate, before = sm.isam.calculateEstimate(), gtsam.Values(sm.isam.getLinearizationPoint())
+        sm.process(frame)
+        if frame.k == 13:
+            after = gtsam.Values(sm.isam.getLinearizationPoint())  # (a copy: GTSAM returns its own)
+    assert counter.updates == d.num_frames  # no marginalisation in 40 frames
+    assert jumped and jumped < set(before.keys())
+    for key in before.keys():
+        if factors.key_kind(key)[0] == "x":
+            np.testing.assert_allclose(after.atPose3(key).matrix(), before.atPose3(key).matrix(), atol=1e-12)
+        else:
+            want = estimate.atPoint3(key) if key in jumped else before.atPoint3(key)
+            np.testing.assert_allclose(after.atPoint3(key), want, atol=1e-9)
 class _FailsToEstimate(_FailsOnce):
     """An ISAM2 whose updates pass and whose first ``calculateEstimatePose3`` (of ``key``, if given)
     raises as GTSAM does for an indeterminate system."""
@@ -425,11 +452,15 @@ def test_a_marginalisation_does_not_move_the_estimate(seed):
     linearised system of the remaining variables as it was: the update after the first marginalisation
     (frame 30 of a 30-frame lag) gives the full smoother's online pose to rounding. (A rebuild at the
     current estimate, as before, relinearised the window and moved it by 1.3-4.0 mm on these seeds.)
-    The window's anchor is off here: it is one factor more, and it moved this pose by 0.6 mm on seed 0."""
+    The window's anchor is off here: it is one factor more, and it moved this pose by 0.6 mm on seed 0.
+    So is the relinearisation of the landmarks that jumped, which the marginalisation's update does
+    (so that the marginal is not taken at their stale linearisation), and the full smoother only in the
+    next frame's: it gives 1e-5 m here."""
     d = synthetic.generate(synthetic.preset("small", seed=seed))
     online = {}
     for lag in (0, 30):
-        sm = ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config(fixed_lag=lag, window_anchor_sigma=None))
+        sm = ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(),
+                           ISAM2Config(fixed_lag=lag, window_anchor_sigma=None, relinearize_landmark_angle=None))
         for frame in frames(d):
             sm.process(frame)
             if frame.k == 31:
@@ -635,18 +666,18 @@ def test_online_is_each_pose_right_after_its_frame_and_smoothed_is_the_end(tiny_
 
 
 @pytest.mark.slow
-def test_forced_relinearisation_pays_for_its_second_update():
-    """``ISAM2Config.relinearize_landmark_m``: a second iSAM2 update on a frame after which a landmark
-    it saw sits more than 1 m from its linearisation point. It must buy its cost (03.npz: 19.7 s against
-    17.2 s without): the online estimate between relinearisations is otherwise built on stale
-    linearisations of far landmarks. Over the small drive's seeds 0-4, without it the mean online ATE
-    is at least 20% larger (measured: 1.31x, 0.088 m against 0.116 m); relinearising at every update
-    instead (skip 1) is as accurate but costs 30.9 s on 03.npz."""
-    ates = {1.0: [], None: []}
+def test_relinearising_the_landmarks_that_jumped_pays():
+    """``ISAM2Config.relinearize_landmark_angle``: a landmark seen in the frame that moved more than
+    0.1 times its distance from the camera is relinearised in the next update instead of waiting for the
+    skip. It must buy its cost (03.npz: about 15% more time): the online estimate between
+    relinearisations is otherwise built on stale linearisations of far landmarks. Over the small drive's
+    seeds 0-4, without it the mean online ATE is at least 20% larger (measured: 1.36x, 0.116 m against
+    0.086 m)."""
+    ates = {0.1: [], None: []}
     for seed in range(5):
         d = synthetic.generate(synthetic.preset("small", seed=seed))
-        for limit in ates:
+        for angle in ates:
             sm = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(),
-                                    ISAM2Config(relinearize_landmark_m=limit)), d)
-            ates[limit].append(_ate(sm.result().world_T_imu, d.gt_world_T_imu))
-    assert np.mean(ates[None]) >= 1.2 * np.mean(ates[1.0]), ates
+                                    ISAM2Config(relinearize_landmark_angle=angle)), d)
+            ates[angle].append(_ate(sm.result().world_T_imu, d.gt_world_T_imu))
+    assert np.mean(ates[None]) >= 1.2 * np.mean(ates[0.1]), ates
