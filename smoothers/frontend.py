@@ -20,7 +20,7 @@ import numpy as np
 
 from vislam.core import chi2
 from vislam.core.camera import StereoCamera
-from vislam.core.estimation import DelayedInitialisation, Estimate, Frame, NoiseModel, motion_increment, repeated_rows
+from vislam.core.estimation import DelayedInitialisation, Estimate, Frame, NoiseModel, repeated_rows
 from vislam.smoothers import factors
 from vislam.smoothers.config import ISAM2Config
 from vislam.smoothers.factors import L, X
@@ -44,6 +44,7 @@ COUNTERS = (
     "dropped_landmarks",
     "dropped_degenerate",  # of which: behind every camera observing them when a rebuild was needed
     "jumped_landmarks",  # landmarks relinearised in the next update, see ISAM2Config.relinearize_landmark_angle
+    "relinearizations_before_marginal",  # extra updates for those next to the keys a marginalisation removes
     "recoveries",  # failed updates recovered by dropping factors and rebuilding
     "last_resort_rebuilds",  # recoveries that kept only the pose chain
     "window_restarts",  # fixed lag: last resorts whose marginal factors were indeterminate (see ISAM2Smoother._recover)
@@ -119,8 +120,8 @@ class GraphFrontEnd:
             motion = [factors.prior_factor(world_T_imu, self.noise)]
         else:
             u = self.noise.corrected(frame.u)
-            world_T_imu = self._pose_estimate(k - 1) @ motion_increment(u, frame.tau)
             motion = [factors.between_factor(k, u, frame.tau, self.noise)]
+            world_T_imu = self._pose_estimate(k - 1) @ motion[0].measured().matrix()  # (its measurement: motion_increment(u, tau))
         values.insert(X(k), factors.pose3(world_T_imu))
 
         stereo: list[tuple[int, gtsam.NonlinearFactor]] = []

@@ -13,6 +13,8 @@ pose's estimate: every frame gets a pose.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import gtsam
 import numpy as np
 
@@ -25,6 +27,18 @@ from vislam.smoothers.fixed_lag import FixedLag
 from vislam.smoothers.frontend import GraphFrontEnd
 from vislam.smoothers.factors import L, X
 from vislam.smoothers.ledger import FactorLedger
+
+
+@dataclass(frozen=True)
+class _Leaving:
+    """What a frame's update marginalises: poses, landmarks, their keys, those keys' neighbours in the
+    graph, and the window's anchor (no factor or one)."""
+
+    poses: range
+    landmarks: list[int]
+    keys: list[int]
+    near: set[int]
+    anchor: list[gtsam.NonlinearFactor]
 
 
 class ISAM2Smoother(GraphFrontEnd):
@@ -65,6 +79,7 @@ class ISAM2Smoother(GraphFrontEnd):
 
     # -- the update ------------------------------------------------------------------------
     def _commit(self, k, motion, stereo, values, new_ids, priors) -> None:
+        leaving = self._leaving(k, {lid for lid, _ in stereo})  # (before this frame's factors enter the ledger)
         start = self._ledger.next_index
         graph = gtsam.NonlinearFactorGraph()
         for f in motion:
@@ -73,6 +88,10 @@ class ISAM2Smoother(GraphFrontEnd):
         for lid, f in stereo + priors:
             graph.add(f)
             self._ledger.add(f, lid)
+        observed = {key for i in range(graph.size()) for key in graph.at(i).keys()}
+        for f in leaving.anchor if leaving else []:
+            graph.add(f)
+            self._ledger.add(f)
         for lid in new_ids:
             self._landmarks[lid] = k
             self.stats["landmarks_added"] += 1
@@ -81,12 +100,17 @@ class ISAM2Smoother(GraphFrontEnd):
         self.stats["factors_added"] += len(stereo)
         result = None
         params = self._update_params(regular=k % self.config.relinearize_skip == 0)
+        if leaving:
+            self._order_leaving_first(params, leaving, observed, values)
         try:
             result = self.isam.update(graph, values, params)
             if self._held is not None:
                 for key in values.keys():
                     self._held.push_back(key)
         except RuntimeError as exc:
+            if leaving:  # the window stays as it is until the next marginalisation
+                self.stats["failed_marginalizations"] += 1
+                leaving = None
             self._recover(exc, k, start, values)
         self._per_frame["variables_relinearized"].append(result.getVariablesRelinearized() if result else -1)
         self._per_frame["variables_reeliminated"].append(result.getVariablesReeliminated() if result else -1)
@@ -102,8 +126,8 @@ class ISAM2Smoother(GraphFrontEnd):
                 self._online_cov[k] = se3.covariance_from_gtsam(self.isam.marginalCovariance(X(k)))
             except RuntimeError:
                 self.stats["failed_marginal_covariances"] += 1
-        if self._lag.due(k):
-            self._marginalize(k)
+        if leaving:
+            self._marginalize(k, leaving)
         self._per_frame["live_factors"].append(len(self._ledger))
 
     def _new_pose(self, k: int, values: gtsam.Values) -> np.ndarray:
@@ -121,16 +145,19 @@ class ISAM2Smoother(GraphFrontEnd):
 
     def _jumped_landmarks(self, world_T_imu: np.ndarray, lids: list[int]) -> list[int]:
         """Keys of the landmarks ``lids`` (seen in this frame) whose estimate lies farther from their
-        linearisation point than ``relinearize_landmark_angle`` times their distance from the camera."""
+        linearisation point than ``relinearize_landmark_angle`` times their distance from the camera.
+        Not those a marginal factor holds: iSAM2 keeps their linearisation point (``getFixedVariables``)."""
         angle = self.config.relinearize_landmark_angle
-        keys = [L(lid) for lid in set(lids) if lid in self._landmarks]
+        fixed = self.isam.getFixedVariables()
+        keys = [L(lid) for lid in set(lids) if lid in self._landmarks and not fixed.count(L(lid))]
         if angle is None or not keys:
             return []
-        delta = self.isam.getDelta()
-        moved = np.array([np.linalg.norm(delta.at(key)) for key in keys])
-        points = np.array([self.isam.calculateEstimatePoint3(key) for key in keys])
-        distance = np.linalg.norm(self.camera.world_to_camera(world_T_imu, points), axis=1)
-        return [key for key, jump in zip(keys, moved > angle * distance) if jump]
+        delta = self.isam.getDelta().vector(gtsam.KeyVector(keys)).reshape(-1, 3)
+        theta = self.isam.getLinearizationPoint()
+        points = np.array([theta.atPoint3(key) for key in keys]) + delta  # (a Point3 retracts by adding)
+        centre = world_T_imu[:3, :3] @ self.camera.imu_T_cam[:3, 3] + world_T_imu[:3, 3]
+        jumped = np.linalg.norm(delta, axis=1) > angle * np.linalg.norm(points - centre, axis=1)
+        return [key for key, jump in zip(keys, jumped) if jump]
 
     def _update_params(self, regular: bool) -> gtsam.ISAM2UpdateParams:
         """The relinearisation of the next update. On a frame where it is ``regular`` (every
@@ -269,51 +296,81 @@ class ISAM2Smoother(GraphFrontEnd):
         self.isam.update(graph, factors.values_at(self._cache, keys))
 
     # -- bounded memory --------------------------------------------------------------------
-    def _marginalize(self, k: int) -> None:
-        """Marginalise the poses and landmarks leaving the window (`FixedLag.leaving`) on iSAM2's own Bayes
-        tree, as GTSAM's ``IncrementalFixedLagSmoother`` does: one update re-eliminates the cliques that
-        hold the leaving keys or their neighbours in the graph (and their ancestors) with the leaving
-        keys ordered first (``constrainedKeys``), so that they are leaves, and
-        ``marginalizeLeaves`` replaces their factors by the marginal, a ``LinearContainerFactor`` at the
-        current linearisation point; iSAM2 keeps the linearisation points of its variables fixed. Nothing
-        is relinearised: a rebuild at the current estimate instead takes a Gauss-Newton step from there
-        for the whole window, which moved 0027.npz's online pose by 0.8 m at its first marginalisation.
+    def _leaving(self, k: int, seen: set[int]) -> _Leaving | None:
+        """What frame ``k``'s update marginalises (`FixedLag.leaving`, less the landmarks ``seen`` in it),
+        with the window's anchor (``ISAM2Config.window_anchor_sigma``): a prior on the new first pose at
+        its estimate. None when nothing is due, or when that estimate fails (a failed marginalisation:
+        the smoother recovers, and the window stays as it is until the next)."""
+        if not self._lag.due(k):
+            return None
+        old_poses, old_lms = self._lag.leaving(k, self._landmarks)
+        if not old_poses:
+            return None
+        old_lms = [lid for lid in old_lms if lid not in seen]
+        anchor = []
+        if self.config.window_anchor_sigma is not None:
+            try:
+                world_T_imu = self.isam.calculateEstimatePose3(X(old_poses.stop)).matrix()
+            except RuntimeError as exc:
+                self.stats["failed_marginalizations"] += 1
+                self._recover(exc, k, self._ledger.next_index, None)
+                return None
+            anchor.append(factors.prior_factor(world_T_imu, self.noise, old_poses.stop, sigma=self.config.window_anchor_sigma))
+        keys = [X(j) for j in old_poses] + [L(lid) for lid in old_lms]
+        index, graph = self.isam.getVariableIndex(), self.isam.getFactorsUnsafe()
+        near = set(keys)
+        for key in keys:
+            for i in index.at(key):
+                near.update(graph.at(i).keys())
+        return _Leaving(old_poses, old_lms, keys, near, anchor)
+
+    def _order_leaving_first(self, params: gtsam.ISAM2UpdateParams, leaving: _Leaving, observed: set[int],
+                             values: gtsam.Values) -> None:
+        """Make the update re-eliminate the cliques that hold the leaving keys or their neighbours in the
+        graph (and their ancestors), with the leaving keys ordered first (``constrainedKeys``) and the
+        keys of the frame's factors last, as iSAM2 orders them by itself.
 
         Why the neighbours suffice: the separator of a clique is the set of variables outside its
         subtree adjacent to one inside, so a clique whose separator holds a leaving key has a neighbour
         of that key in its subtree, and is re-eliminated as that neighbour's clique or its ancestor.
         (GTSAM's smoother marks the same cliques by walking the Bayes tree, which the Python wrapper
-        does not expose.)
-
-        The same update anchors the window (``ISAM2Config.window_anchor_sigma``): a prior on the new
-        first pose at its estimate."""
-        old_poses, old_lms = self._lag.leaving(k, self._landmarks)
-        if not old_poses:
-            return
-        drop = [X(j) for j in old_poses] + [L(lid) for lid in old_lms]
-        leaving = set(drop)
-        order, kept = gtsam.KeyGroupMap(), gtsam.KeyList()  # kept: the next held keys
-        for key in self.isam.getLinearizationPoint().keys():
-            order.insert2(key, 0 if key in leaving else 1)
-            if key not in leaving:
-                kept.push_back(key)
-        index, graph = self.isam.getVariableIndex(), self.isam.getFactorsUnsafe()
-        near = set(drop)
-        for key in drop:
-            for i in index.at(key):
-                near.update(graph.at(i).keys())
+        does not expose.)"""
+        order, gone = gtsam.KeyGroupMap(), set(leaving.keys)
+        for key in list(self.isam.getLinearizationPoint().keys()) + list(values.keys()):
+            order.insert2(key, 0 if key in gone else 2 if key in observed else 1)
         marked = gtsam.KeyList()
-        for key in near:
+        for key in leaving.near:
             marked.push_back(key)
-        p = self._update_params(regular=False)  # (relinearises what jumped in this frame's update)
-        p.constrainedKeys = order
-        p.extraReelimKeys = marked
+        params.constrainedKeys = order
+        params.extraReelimKeys = marked
+
+    def _marginalize(self, k: int, leaving: _Leaving) -> None:
+        """Marginalise the leaving poses and landmarks on iSAM2's own Bayes tree, as GTSAM's
+        ``IncrementalFixedLagSmoother`` does: the frame's update made them leaves
+        (`_order_leaving_first`), and ``marginalizeLeaves`` replaces their factors by the marginal, a
+        ``LinearContainerFactor`` at the current linearisation point; iSAM2 keeps the linearisation
+        points of its variables fixed. A rebuild at the current estimate instead takes a Gauss-Newton
+        step from there for the whole window, which moved 0027.npz's online pose by 0.8 m at its first
+        marginalisation.
+
+        The marginal keeps the linearisation point of the leaving keys' neighbours for good. So a
+        landmark among them that jumped in this frame's update (`_jumped_landmarks`: one tracked across
+        the whole window) is relinearised first, in an update of its own, instead of in the next frame's
+        (``relinearizations_before_marginal``). Taken at its stale point, such a marginal lifted the
+        online ATE of the default synthetic drive's seed 0 from 0.10 to 0.18 m."""
         leaves = gtsam.KeyList()
-        for key in drop:
+        for key in leaving.keys:
             leaves.push_back(key)
         try:
-            self.isam.update(self._anchor(old_poses.stop), gtsam.Values(), p)
-            self._snapshot(None)
+            if any(key in leaving.near for key in self._jumped):
+                self.stats["relinearizations_before_marginal"] += 1
+                params = self._update_params(regular=False)
+                self._order_leaving_first(params, leaving, set(), gtsam.Values())
+                self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), params)
+            for j in leaving.poses:
+                self._cache[X(j)] = self.isam.calculateEstimatePose3(X(j)).matrix()
+            for lid in leaving.landmarks:
+                self._cache[L(lid)] = self.isam.calculateEstimatePoint3(L(lid))
             added, deleted = self.isam.marginalizeLeavesWithIndices(leaves)
         except RuntimeError as exc:  # leave the window as it is this time; try again at the next marginalisation
             self.stats["failed_marginalizations"] += 1
@@ -323,8 +380,8 @@ class ISAM2Smoother(GraphFrontEnd):
         if added != list(range(self._ledger.next_index, self._ledger.next_index + len(added))):
             # iSAM2 appends the marginal factors, as the ledger does; anything else is a bug
             raise RuntimeError(f"factor ledger out of step with iSAM2: marginal factors {added}, ledger at {self._ledger.next_index}")
-        self._lag.freeze(old_poses, old_lms, self._cache)
-        for lid in old_lms:
+        self._lag.freeze(leaving.poses, leaving.landmarks, self._cache)
+        for lid in leaving.landmarks:
             self._landmarks.pop(lid)
             self._marginalized.add(lid)
         for i in deleted:
@@ -333,22 +390,12 @@ class ISAM2Smoother(GraphFrontEnd):
         for i in added:
             self._ledger.add(held.at(i))
         self.stats["marginalizations"] += 1
-        self.stats["marginalized_poses"] += len(old_poses)
-        self.stats["marginalized_landmarks"] += len(old_lms)
-        for key in drop:
+        self.stats["marginalized_poses"] += len(leaving.poses)
+        self.stats["marginalized_landmarks"] += len(leaving.landmarks)
+        for key in leaving.keys:
             self._cache.pop(key, None)
-        self._held = kept
-
-    def _anchor(self, first: int) -> gtsam.NonlinearFactorGraph:
-        """The window's anchor (``ISAM2Config.window_anchor_sigma``), entered in the ledger: a prior on
-        pose ``first`` at its estimate, or nothing."""
-        graph = gtsam.NonlinearFactorGraph()
-        if self.config.window_anchor_sigma is not None:
-            world_T_imu = self.isam.calculateEstimatePose3(X(first)).matrix()
-            f = factors.prior_factor(world_T_imu, self.noise, first, sigma=self.config.window_anchor_sigma)
-            graph.add(f)
-            self._ledger.add(f)
-        return graph
+            if self._held is not None:
+                self._held.remove(key)
 
     # -- outputs ---------------------------------------------------------------------------
     def _final_updates(self) -> None:

@@ -452,15 +452,11 @@ def test_a_marginalisation_does_not_move_the_estimate(seed):
     linearised system of the remaining variables as it was: the update after the first marginalisation
     (frame 30 of a 30-frame lag) gives the full smoother's online pose to rounding. (A rebuild at the
     current estimate, as before, relinearised the window and moved it by 1.3-4.0 mm on these seeds.)
-    The window's anchor is off here: it is one factor more, and it moved this pose by 0.6 mm on seed 0.
-    So is the relinearisation of the landmarks that jumped, which the marginalisation's update does
-    (so that the marginal is not taken at their stale linearisation), and the full smoother only in the
-    next frame's: it gives 1e-5 m here."""
+    The window's anchor is off here: it is one factor more, and it moved this pose by 0.6 mm on seed 0."""
     d = synthetic.generate(synthetic.preset("small", seed=seed))
     online = {}
     for lag in (0, 30):
-        sm = ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(),
-                           ISAM2Config(fixed_lag=lag, window_anchor_sigma=None, relinearize_landmark_angle=None))
+        sm = ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config(fixed_lag=lag, window_anchor_sigma=None))
         for frame in frames(d):
             sm.process(frame)
             if frame.k == 31:
@@ -468,6 +464,28 @@ def test_a_marginalisation_does_not_move_the_estimate(seed):
         online[lag] = sm._online[31]
         assert sm.stats["marginalizations"] == (0 if lag == 0 else 1)
     np.testing.assert_allclose(online[30], online[0], atol=1e-6)
+
+
+def test_a_landmark_that_jumped_next_to_the_leaving_keys_is_relinearised_before_the_marginal(tiny_drive):
+    """The marginal keeps the linearisation point of the leaving keys' neighbours for good, so one of
+    them that jumped in the frame's update is relinearised (at its estimate) before the marginal is taken,
+    not in the next frame's update. A short lag and a small angle, so that it happens."""
+    d = tiny_drive
+    sm = ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(),
+                       ISAM2Config(fixed_lag=10, marginalize_every=5, relinearize_landmark_angle=0.01))
+    marginalize, relinearised = sm._marginalize, []
+
+    def checked(k, leaving):
+        stale = [key for key in sm._jumped if key in leaving.near]
+        estimate = {key: sm.isam.calculateEstimatePoint3(key) for key in stale}
+        marginalize(k, leaving)
+        for key in stale:
+            np.testing.assert_allclose(sm.isam.getLinearizationPoint().atPoint3(key), estimate[key], atol=1e-9)
+        relinearised.append(len(stale))
+
+    sm._marginalize = checked
+    est = _run(sm, d).result()
+    assert est.stats["relinearizations_before_marginal"] == np.count_nonzero(relinearised) > 0
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
