@@ -84,7 +84,7 @@ def toml_text(result: Calibration, names: list[str]) -> str:
 # 4.75-5.69 m, 0027 5.86-9.73 m), relinearised at every update it does less (5.74-5.80 m, 5.65-7.08 m),
 # and relinearised also once a variable moves 0.02 (m or rad) instead of iSAM2's 0.1 (5.7 degrees) it
 # does not (0020 5.438 m three times, 0027 4.64-4.84 m four times, in 49-64 s instead of 151 s: fewer
-# landmarks jump far enough to need the second update). 0.02 is the one value tried, not a fit.
+# landmarks jump far enough to need the second update of then). 0.02 is the one value tried, not a fit.
 KERNEL_SETTINGS = {"huber": {"robust_kernel": "huber"},
                    "geman-mcclure": {"robust_kernel": "geman-mcclure", "relinearize_skip": 1, "relinearize_threshold": 0.02}}
 
