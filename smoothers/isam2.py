@@ -62,6 +62,7 @@ class ISAM2Smoother(GraphFrontEnd):
         self._online_cov: dict[int, np.ndarray] = {}  # frame -> 6x6 [dp; dtheta], ISAM2Config.online_covariance_every
         self._held: gtsam.KeyList | None = None  # all keys, for noRelinKeys (None = rebuild lazily)
         self._jumped: list[int] = []  # keys to relinearise in the next update (`_jumped_landmarks`)
+        self._imu_p_cam = camera.imu_T_cam[:3, 3]  # the left camera's centre in the IMU frame
         self._per_frame.update({"jumped_landmarks": [], "variables_relinearized": [], "variables_reeliminated": [], "live_factors": []})
 
     # -- estimates -------------------------------------------------------------------------
@@ -88,10 +89,11 @@ class ISAM2Smoother(GraphFrontEnd):
         for lid, f in stereo + priors:
             graph.add(f)
             self._ledger.add(f, lid)
-        observed = {key for i in range(graph.size()) for key in graph.at(i).keys()}
-        for f in leaving.anchor if leaving else []:
-            graph.add(f)
-            self._ledger.add(f)
+        if leaving:
+            observed = {key for i in range(graph.size()) for key in graph.at(i).keys()}  # (not the anchor's)
+            for f in leaving.anchor:
+                graph.add(f)
+                self._ledger.add(f)
         for lid in new_ids:
             self._landmarks[lid] = k
             self.stats["landmarks_added"] += 1
@@ -155,7 +157,7 @@ class ISAM2Smoother(GraphFrontEnd):
         delta = self.isam.getDelta().vector(gtsam.KeyVector(keys)).reshape(-1, 3)
         theta = self.isam.getLinearizationPoint()
         points = np.array([theta.atPoint3(key) for key in keys]) + delta  # (a Point3 retracts by adding)
-        centre = world_T_imu[:3, :3] @ self.camera.imu_T_cam[:3, 3] + world_T_imu[:3, 3]
+        centre = world_T_imu[:3, :3] @ self._imu_p_cam + world_T_imu[:3, 3]
         jumped = np.linalg.norm(delta, axis=1) > angle * np.linalg.norm(points - centre, axis=1)
         return [key for key, jump in zip(keys, jumped) if jump]
 
@@ -164,7 +166,7 @@ class ISAM2Smoother(GraphFrontEnd):
         ``relinearize_skip``-th), iSAM2's own check: every variable past ``relinearize_threshold``.
         Otherwise only the landmarks that jumped in the last update (`_jumped_landmarks`): every
         other key is held (``noRelinKeys``, which the parameters copy). GTSAM's ``relinearizeSkip``
-        is 1, so that the smoother's extra updates (marginalisations) do not shift the schedule."""
+        is 1, so that no other update (a rebuild's, one before a marginal) shifts the schedule."""
         p = gtsam.ISAM2UpdateParams()
         jumped, self._jumped = self._jumped, []
         if regular:
@@ -222,7 +224,8 @@ class ISAM2Smoother(GraphFrontEnd):
 
         Each attempt drops what the error blames: the landmark GTSAM names; else (a pose, or no key)
         the stereo factors of the frame being added (ledger index ``start`` on); else, when the
-        failure comes from an update that added nothing (final updates, marginalisation), the landmarks seen in the newest frame. Degenerate landmarks go too. Only
+        failure comes from an update that added nothing (final updates, the relinearisation before a
+        marginal), the landmarks seen in the newest frame. Degenerate landmarks go too. Only
         when every attempt fails is the pose chain all that is kept (``last_resort_rebuilds``). The
         pose chain alone is determinate unless the fixed lag's marginal factors are not (they can
         leave a landmark without information); then the window restarts (`_restart_window`)."""
