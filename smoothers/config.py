@@ -57,14 +57,14 @@ class ISAM2Config:
     # then those of a window known to the anchor's uncertainty.
     window_anchor_sigma: tuple[float, ...] | None = (0.1, 0.1, 0.1, 0.01, 0.01, 0.01)
     # A landmark seen in the frame whose estimate lies farther from its linearisation point than this
-    # times its distance from the camera is relinearised in the next update (the next frame's, or this
-    # frame's marginalisation) instead of waiting for the skip. Its move turns the ray to it by up to
-    # that angle (rad), and iSAM2 relinearises a pose whose rotation moves `relinearize_threshold`
-    # (0.1 rad), hence the same default. A far landmark triangulated from one noisy disparity otherwise
-    # jumps by tens of metres on a stale linearisation, can land behind the cameras and drag the
-    # poses. One update per frame still: a second update in the same frame (the rule before this one)
-    # was no more accurate and twice as slow (README, "Relinearising a landmark that jumps"). None =
-    # plain iSAM2.
+    # times its distance from the camera is relinearised in the next frame's update instead of waiting
+    # for the skip (before the marginal, in a frame that marginalises next to it). Its move turns the
+    # ray to it by up to that angle (rad), and iSAM2 relinearises a pose whose rotation moves
+    # `relinearize_threshold` (0.1 rad), hence the same default. A far landmark triangulated from one
+    # noisy disparity otherwise jumps by tens of metres on a stale linearisation, can land behind the
+    # cameras and drag the poses. One update per frame still: a second update in the same frame (the
+    # rule before this one) was about as accurate and twice as slow (README, "Relinearising a landmark
+    # that jumps"). None = plain iSAM2.
     relinearize_landmark_angle: float | None = 0.1
     final_updates: int = 2  # extra forced-relinearisation iSAM2 updates in result(), 0 = none
     # Every this many frames, the online marginal covariance of the new pose (right after its update,

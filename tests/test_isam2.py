@@ -332,6 +332,8 @@ def test_a_landmark_that_jumped_is_relinearised_in_the_next_update_and_nothing_e
         else:
             want = estimate.atPoint3(key) if key in jumped else before.atPoint3(key)
             np.testing.assert_allclose(after.atPoint3(key), want, atol=1e-9)
+
+
 class _FailsToEstimate(_FailsOnce):
     """An ISAM2 whose updates pass and whose first ``calculateEstimatePose3`` (of ``key``, if given)
     raises as GTSAM does for an indeterminate system."""
@@ -687,10 +689,10 @@ def test_online_is_each_pose_right_after_its_frame_and_smoothed_is_the_end(tiny_
 def test_relinearising_the_landmarks_that_jumped_pays():
     """``ISAM2Config.relinearize_landmark_angle``: a landmark seen in the frame that moved more than
     0.1 times its distance from the camera is relinearised in the next update instead of waiting for the
-    skip. It must buy its cost (03.npz: about 15% more time): the online estimate between
-    relinearisations is otherwise built on stale linearisations of far landmarks. Over the small drive's
-    seeds 0-4, without it the mean online ATE is at least 20% larger (measured: 1.36x, 0.116 m against
-    0.086 m)."""
+    skip. It must buy its cost (03.npz: 11.3 s against 8.2 s without, alternating runs): the online
+    estimate between relinearisations is otherwise built on stale linearisations of far landmarks. Over
+    the small drive's seeds 0-4, without it the mean online ATE is at least 20% larger (measured: 1.40x,
+    0.120 m against 0.086 m)."""
     ates = {0.1: [], None: []}
     for seed in range(5):
         d = synthetic.generate(synthetic.preset("small", seed=seed))
