@@ -80,7 +80,7 @@ class ISAM2Smoother(GraphFrontEnd):
 
     # -- the update ------------------------------------------------------------------------
     def _commit(self, k, motion, stereo, values, new_ids, priors) -> None:
-        leaving = self._leaving(k, {lid for lid, _ in stereo})  # (before this frame's factors enter the ledger)
+        leaving = self._leaving(k, stereo)  # (before this frame's factors enter the ledger)
         start = self._ledger.next_index
         graph = gtsam.NonlinearFactorGraph()
         for f in motion:
@@ -299,8 +299,8 @@ class ISAM2Smoother(GraphFrontEnd):
         self.isam.update(graph, factors.values_at(self._cache, keys))
 
     # -- bounded memory --------------------------------------------------------------------
-    def _leaving(self, k: int, seen: set[int]) -> _Leaving | None:
-        """What frame ``k``'s update marginalises (`FixedLag.leaving`, less the landmarks ``seen`` in it),
+    def _leaving(self, k: int, stereo: list) -> _Leaving | None:
+        """What frame ``k``'s update marginalises (`FixedLag.leaving`, less the landmarks of its ``stereo`` factors),
         with the window's anchor (``ISAM2Config.window_anchor_sigma``): a prior on the new first pose at
         its estimate. None when nothing is due, or when that estimate fails (a failed marginalisation:
         the smoother recovers, and the window stays as it is until the next)."""
@@ -309,6 +309,7 @@ class ISAM2Smoother(GraphFrontEnd):
         old_poses, old_lms = self._lag.leaving(k, self._landmarks)
         if not old_poses:
             return None
+        seen = {lid for lid, _ in stereo}
         old_lms = [lid for lid in old_lms if lid not in seen]
         anchor = []
         if self.config.window_anchor_sigma is not None:
