@@ -150,9 +150,11 @@ class ISAM2Smoother(GraphFrontEnd):
         linearisation point than ``relinearize_landmark_angle`` times their distance from the camera.
         Not those a marginal factor holds: iSAM2 keeps their linearisation point (``getFixedVariables``)."""
         angle = self.config.relinearize_landmark_angle
+        if angle is None or not lids:
+            return []
         fixed = self.isam.getFixedVariables()
         keys = [L(lid) for lid in set(lids) if lid in self._landmarks and not fixed.count(L(lid))]
-        if angle is None or not keys:
+        if not keys:
             return []
         delta = self.isam.getDelta().vector(gtsam.KeyVector(keys)).reshape(-1, 3)
         theta = self.isam.getLinearizationPoint()
