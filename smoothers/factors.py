@@ -24,7 +24,7 @@ import numpy as np
 
 from vislam.core import se3
 from vislam.core.camera import StereoCamera
-from vislam.core.estimation import NoiseModel, motion_increment
+from vislam.core.estimation import NoiseModel
 from vislam.smoothers.config import ROBUST_KERNELS
 
 _POSE_CHR, _LANDMARK_CHR = "x", "l"
@@ -102,9 +102,10 @@ def stereo_noise(pixel_sigma: float, robust_k: float | None, kernel: str = "hube
     return gtsam.noiseModel.Robust.Create(ROBUST_KERNELS[kernel].Create(float(robust_k)), base)
 
 
-def stereo_point(z: np.ndarray) -> gtsam.StereoPoint2:
-    """``[uL, vL, uR, vR] -> StereoPoint2(uL, uR, v)`` with ``v = (vL + vR) / 2``."""
-    return gtsam.StereoPoint2(float(z[0]), float(z[2]), 0.5 * float(z[1] + z[3]))
+def stereo_points(z: np.ndarray) -> list[gtsam.StereoPoint2]:
+    """``[uL, vL, uR, vR] -> StereoPoint2(uL, uR, v)`` with ``v = (vL + vR) / 2``, for each row of ``z`` (n, 4)."""
+    z = np.asarray(z, dtype=float).reshape(-1, 4)
+    return [gtsam.StereoPoint2(*row) for row in np.column_stack([z[:, 0], z[:, 2], 0.5 * (z[:, 1] + z[:, 3])]).tolist()]
 
 
 def prior_factor(world_T_imu: np.ndarray, noise: NoiseModel, k: int = 0, sigma=None) -> gtsam.NonlinearFactor:
@@ -115,9 +116,11 @@ def prior_factor(world_T_imu: np.ndarray, noise: NoiseModel, k: int = 0, sigma=N
 
 
 def between_factor(k: int, u: np.ndarray, tau: float, noise: NoiseModel) -> gtsam.NonlinearFactor:
-    """``X(k-1) -> X(k)``: measurement ``Exp(tau u)``, covariance the EKF's ``W(tau)`` in GTSAM order."""
-    W = noise.W(max(float(tau), _MIN_TAU))
-    return gtsam.BetweenFactorPose3(X(k - 1), X(k), pose3(motion_increment(u, tau)), gaussian(se3.covariance_to_gtsam(W)))
+    """``X(k-1) -> X(k)``: measurement ``Exp(tau u)`` (the EKF's `motion_increment`, as GTSAM's ``Pose3.Expmap``
+    of the reordered twist), covariance the EKF's ``W(tau) = tau diag(process_noise)`` in GTSAM order."""
+    measured = gtsam.Pose3.Expmap(se3.to_gtsam_tangent(float(tau) * np.asarray(u, dtype=float)))
+    variances = max(float(tau), _MIN_TAU) * se3.to_gtsam_tangent(np.asarray(noise.process_noise, dtype=float))
+    return gtsam.BetweenFactorPose3(X(k - 1), X(k), measured, gtsam.noiseModel.Diagonal.Variances(variances))
 
 
 def landmark_priors(k: int, landmark_ids, z: np.ndarray, camera: StereoCamera, pixel_sigma: float,
@@ -128,14 +131,14 @@ def landmark_priors(k: int, landmark_ids, z: np.ndarray, camera: StereoCamera, p
     (``u = p / r``, ``B`` the bearing's tangent basis). A relative factor: it adds no information about
     the global transform, and defines the point wherever the stereo factor cannot (behind the camera)."""
     p, C, _ = camera.triangulate(np.eye(4), np.asarray(z, dtype=float).reshape(-1, 4), pixel_sigma**2)
-    out = []
-    for lid, p_j, C_j in zip(landmark_ids, p, C):
-        r = float(np.linalg.norm(p_j))
-        u = p_j / r
-        bearing = gtsam.Unit3(p_j)
-        J = np.vstack([bearing.basis().T @ (np.eye(3) - np.outer(u, u)) / r, u[None]])
-        out.append(gtsam.BearingRangeFactor3D(X(k), L(int(lid)), bearing, r, gaussian(scale**2 * J @ C_j @ J.T)))
-    return out
+    r = np.linalg.norm(p, axis=1)
+    u = p / r[:, None]
+    bearings = [gtsam.Unit3(p_j) for p_j in p]
+    B = np.array([b.basis() for b in bearings]).reshape(-1, 3, 2)
+    J = np.concatenate([np.swapaxes(B, 1, 2) @ (np.eye(3) - u[:, :, None] * u[:, None, :]) / r[:, None, None], u[:, None]], axis=1)
+    cov = scale**2 * J @ C @ np.swapaxes(J, 1, 2)
+    return [gtsam.BearingRangeFactor3D(X(k), L(int(lid)), bearing, float(r_j), gtsam.noiseModel.Gaussian.Covariance(cov_j))
+            for lid, bearing, r_j, cov_j in zip(landmark_ids, bearings, r, cov)]
 
 
 class StereoFactory:
@@ -147,7 +150,13 @@ class StereoFactory:
         self.model = stereo_noise(pixel_sigma, robust_k, kernel)
 
     def __call__(self, k: int, landmark_id: int, z: np.ndarray) -> gtsam.GenericStereoFactor3D:
-        return gtsam.GenericStereoFactor3D(stereo_point(z), self.model, X(k), L(landmark_id), self.K, self.body_P_sensor)
+        return self.of_frame(k, [landmark_id], z)[0]
+
+    def of_frame(self, k: int, landmark_ids, z: np.ndarray) -> list[gtsam.GenericStereoFactor3D]:
+        """The factors of pose ``k``'s sightings ``z`` (n, 4) of ``landmark_ids`` (n)."""
+        pose = X(k)
+        return [gtsam.GenericStereoFactor3D(point, self.model, pose, L(lid), self.K, self.body_P_sensor)
+                for lid, point in zip(landmark_ids, stereo_points(z))]
 
 
 def solve_batch(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, method: str = "lm",

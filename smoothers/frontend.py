@@ -161,8 +161,8 @@ class GraphFrontEnd:
                     far = in_front & ~(d2 <= self._reprojection_gate) & ~(px <= self.config.reprojection_floor_px)
                     self.stats["gated_reprojection"] += int(np.count_nonzero(far))
                     accept &= ~far
-                for r in rows[accept]:
-                    stereo.append((variables[r], self.stereo(k, variables[r], z[r])))
+                accepted = [variables[r] for r in rows[accept]]
+                stereo += zip(accepted, self.stereo.of_frame(k, accepted, z[rows[accept]]))
             new = np.array(new_rows, dtype=np.int64)
             if new.size:
                 ready = self._initialisation.ready(ids[new], z[new], k)
@@ -176,8 +176,8 @@ class GraphFrontEnd:
                     var = self._new_variable(int(ids[r])) if variables[r] in self._marginalized else variables[r]
                     self._lm_cov[var] = P
                     values.insert(L(var), np.asarray(point, dtype=float))
-                    stereo.append((var, self.stereo(k, var, z[r])))
                     new_ids.append(var)
+                stereo += zip(new_ids, self.stereo.of_frame(k, new_ids, z[new]))
                 if self.config.landmark_prior_scale is not None:
                     priors = list(zip(new_ids, factors.landmark_priors(k, new_ids, z[new], self.camera, self.noise.pixel_sigma,
                                                                        self.config.landmark_prior_scale)))

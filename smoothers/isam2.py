@@ -153,7 +153,7 @@ class ISAM2Smoother(GraphFrontEnd):
         if angle is None or not lids:
             return []
         fixed = self.isam.getFixedVariables()
-        keys = [L(lid) for lid in set(lids) if lid in self._landmarks and not fixed.count(L(lid))]
+        keys = [key for key in (L(lid) for lid in set(lids) if lid in self._landmarks) if not fixed.count(key)]
         if not keys:
             return []
         delta = self.isam.getDelta().vector(gtsam.KeyVector(keys)).reshape(-1, 3)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from vislam.core import se3
 from vislam.core.datasets import synthetic
-from vislam.core.estimation import Frame, NoiseModel, frames
+from vislam.core.estimation import Frame, NoiseModel, frames, motion_increment
 from vislam.filters.prediction import DeadReckoning, motion
 from vislam.smoothers import factors
 from vislam.smoothers.batch import BatchSmoother
@@ -71,8 +71,9 @@ def test_between_covariance_is_the_ekf_process_noise():
     marginals = gtsam.Marginals(graph, values)
     P_gtsam = se3.covariance_from_gtsam(marginals.marginalCovariance(factors.X(2)))
     np.testing.assert_allclose(P_gtsam, P, rtol=1e-9, atol=1e-14)
-    # And the per-step noise model itself is W in GTSAM order.
+    # And the per-step measurement is the EKF's motion increment, and its noise model W in GTSAM order.
     factor = factors.between_factor(1, us[0], taus[0], noise)
+    np.testing.assert_allclose(factor.measured().matrix(), motion_increment(us[0], taus[0]), atol=1e-12)
     sigmas = factor.noiseModel().sigmas()
     np.testing.assert_allclose(sigmas, np.sqrt(np.diag(se3.covariance_to_gtsam(noise.W(taus[0])))), rtol=1e-12)
 
