@@ -82,11 +82,9 @@ class StereoCamera:
         imu_T_world = se3.inverse(world_T_imu)
         p_imu = se3.transform_points(imu_T_world, m_world)
         p_cam = se3.transform_points(self.cam_T_imu, p_imu)
-        dz_dp = self.projection_jacobian(p_cam)
-        cam_R_imu = self.cam_T_imu[:3, :3]
-        dp_dxi = -np.einsum("ij,njk->nik", cam_R_imu, se3.odot(p_imu)[:, :3, :])
-        H_pose = dz_dp @ dp_dxi
-        H_landmark = dz_dp @ (cam_R_imu @ imu_T_world[:3, :3])
+        dz_dp_imu = self.projection_jacobian(p_cam) @ self.cam_T_imu[:3, :3]
+        H_pose = np.concatenate([-dz_dp_imu, dz_dp_imu @ se3.skew(p_imu)], axis=-1)
+        H_landmark = dz_dp_imu @ imu_T_world[:3, :3]
         return self.project_camera(p_cam), H_pose, H_landmark
 
     # --- triangulation ----------------------------------------------------------------------
