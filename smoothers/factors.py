@@ -117,10 +117,10 @@ def prior_factor(world_T_imu: np.ndarray, noise: NoiseModel, k: int = 0, sigma=N
 
 def between_factor(k: int, u: np.ndarray, tau: float, noise: NoiseModel) -> gtsam.NonlinearFactor:
     """``X(k-1) -> X(k)``: measurement ``Exp(tau u)`` (the EKF's `motion_increment`, as GTSAM's ``Pose3.Expmap``
-    of the reordered twist), covariance the EKF's ``W(tau) = tau diag(process_noise)`` in GTSAM order."""
+    of the reordered twist), covariance the EKF's ``W(tau)`` in GTSAM order."""
     measured = gtsam.Pose3.Expmap(se3.to_gtsam_tangent(float(tau) * np.asarray(u, dtype=float)))
-    variances = max(float(tau), _MIN_TAU) * se3.to_gtsam_tangent(np.asarray(noise.process_noise, dtype=float))
-    return gtsam.BetweenFactorPose3(X(k - 1), X(k), measured, gtsam.noiseModel.Diagonal.Variances(variances))
+    W = noise.W(max(float(tau), _MIN_TAU))
+    return gtsam.BetweenFactorPose3(X(k - 1), X(k), measured, gaussian(se3.covariance_to_gtsam(W)))
 
 
 def landmark_priors(k: int, landmark_ids, z: np.ndarray, camera: StereoCamera, pixel_sigma: float,
