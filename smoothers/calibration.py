@@ -188,8 +188,8 @@ def _graph(w: _Window, noise: NoiseModel, huber_k: float) -> tuple[gtsam.Nonline
         pose = pose @ motion_increment(u, tau)
         poses[k] = pose
     stereo = factors.StereoFactory(ds.camera, noise.pixel_sigma, huber_k)
-    for k, lid, z in zip(w.frames, w.ids, w.z):
-        g.add(stereo(int(k), int(lid), z))
+    for f in stereo.of_sightings(w.frames, w.ids, w.z):
+        g.add(f)
     if w.values is not None:
         return g, w.values
     for k, T in poses.items():

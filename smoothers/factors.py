@@ -104,8 +104,7 @@ def stereo_noise(pixel_sigma: float, robust_k: float | None, kernel: str = "hube
 
 def stereo_points(z: np.ndarray) -> list[gtsam.StereoPoint2]:
     """``[uL, vL, uR, vR] -> StereoPoint2(uL, uR, v)`` with ``v = (vL + vR) / 2``, for each row of ``z`` (n, 4)."""
-    z = np.asarray(z, dtype=float).reshape(-1, 4)
-    return [gtsam.StereoPoint2(*row) for row in np.column_stack([z[:, 0], z[:, 2], 0.5 * (z[:, 1] + z[:, 3])]).tolist()]
+    return [gtsam.StereoPoint2(uL, uR, 0.5 * (vL + vR)) for uL, vL, uR, vR in np.asarray(z, dtype=float).reshape(-1, 4).tolist()]
 
 
 def prior_factor(world_T_imu: np.ndarray, noise: NoiseModel, k: int = 0, sigma=None) -> gtsam.NonlinearFactor:
@@ -150,13 +149,12 @@ class StereoFactory:
         self.model = stereo_noise(pixel_sigma, robust_k, kernel)
 
     def __call__(self, k: int, landmark_id: int, z: np.ndarray) -> gtsam.GenericStereoFactor3D:
-        return self.of_frame(k, [landmark_id], z)[0]
+        return self.of_sightings([k], [landmark_id], z)[0]
 
-    def of_frame(self, k: int, landmark_ids, z: np.ndarray) -> list[gtsam.GenericStereoFactor3D]:
-        """The factors of pose ``k``'s sightings ``z`` (n, 4) of ``landmark_ids`` (n)."""
-        pose = X(k)
-        return [gtsam.GenericStereoFactor3D(point, self.model, pose, L(lid), self.K, self.body_P_sensor)
-                for lid, point in zip(landmark_ids, stereo_points(z))]
+    def of_sightings(self, frames, landmark_ids, z: np.ndarray) -> list[gtsam.GenericStereoFactor3D]:
+        """The factors of the sightings ``z`` (n, 4) of ``landmark_ids`` (n) from the poses of ``frames`` (n)."""
+        return [gtsam.GenericStereoFactor3D(point, self.model, X(k), L(lid), self.K, self.body_P_sensor)
+                for k, lid, point in zip(frames, landmark_ids, stereo_points(z))]
 
 
 def solve_batch(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, method: str = "lm",

@@ -162,7 +162,7 @@ class GraphFrontEnd:
                     self.stats["gated_reprojection"] += int(np.count_nonzero(far))
                     accept &= ~far
                 accepted = [variables[r] for r in rows[accept]]
-                stereo += zip(accepted, self.stereo.of_frame(k, accepted, z[rows[accept]]))
+                stereo += zip(accepted, self.stereo.of_sightings([k] * len(accepted), accepted, z[rows[accept]]))
             new = np.array(new_rows, dtype=np.int64)
             if new.size:
                 ready = self._initialisation.ready(ids[new], z[new], k)
@@ -177,7 +177,7 @@ class GraphFrontEnd:
                     self._lm_cov[var] = P
                     values.insert(L(var), np.asarray(point, dtype=float))
                     new_ids.append(var)
-                stereo += zip(new_ids, self.stereo.of_frame(k, new_ids, z[new]))
+                stereo += zip(new_ids, self.stereo.of_sightings([k] * len(new_ids), new_ids, z[new]))
                 if self.config.landmark_prior_scale is not None:
                     priors = list(zip(new_ids, factors.landmark_priors(k, new_ids, z[new], self.camera, self.noise.pixel_sigma,
                                                                        self.config.landmark_prior_scale)))
