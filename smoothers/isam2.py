@@ -400,8 +400,7 @@ class ISAM2Smoother(GraphFrontEnd):
         self.stats["marginalized_landmarks"] += len(leaving.landmarks)
         for key in leaving.keys:
             self._cache.pop(key, None)
-            if self._held is not None:
-                self._held.remove(key)
+        self._held = None  # (rebuilt from the live keys when next needed)
 
     # -- outputs ---------------------------------------------------------------------------
     def _final_updates(self) -> None:
