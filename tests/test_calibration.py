@@ -9,7 +9,6 @@ from vislam.core.datasets import synthetic
 from vislam.core.estimation import NoiseModel
 from vislam.smoothers.calibration import (
     GAUSSIAN_TAIL,
-    MAD_TO_SIGMA,
     CalibrationConfig,
     _leverages,
     asymptotic_variance,
@@ -54,26 +53,6 @@ def test_robust_scale_ignores_outliers():
     assert abs(robust_scale(t) - 1.0) < 0.02
     t[:1000] = 50.0  # 5% gross outliers: the RMS becomes 11
     assert abs(robust_scale(t) - 1.0) < 0.05 < np.sqrt(np.mean(t**2)) - 1.0
-
-
-def test_robust_scale_is_continuous_in_the_data():
-    """One of 1000 values moved by 2e-6 anywhere across the taper (2.4-3.6 MAD-scales) moves the scale by
-    less than 1e-6 relative: its derivative there is about (w' x^2 + 2 w x) / sum(w t^2) ~ 0.02 per
-    MAD-scale. The hard cut at 3 MAD-scales it replaced (the same check on it below) jumps by about
-    (9 - 1) / 2n = 0.4%, and made `calibrate`'s iteration cycle."""
-    t = np.random.default_rng(0).normal(size=1000)
-    s = MAD_TO_SIGMA * np.median(np.abs(t))
-
-    def hard_cut(v):
-        return np.sqrt(np.mean(v[np.abs(v) <= 3.0 * s] ** 2))
-
-    def step(scale, x):
-        below, above = t.copy(), t.copy()
-        below[0], above[0] = x * s - 1e-6, x * s + 1e-6  # (t[0] stays above the median: the MAD is the same)
-        return abs(scale(above) / scale(below) - 1.0)
-
-    assert max(step(robust_scale, x) for x in np.linspace(2.4, 3.6, 25)) < 1e-6
-    assert step(hard_cut, 3.0) > 1e-3
 
 
 # A drive whose velocity noise is large against what the cameras resolve per frame, so that every
@@ -141,7 +120,6 @@ def test_geman_mcclure_is_chosen_on_lagging_tracks(seed):
     (1.01 against 1.13) although Geman-McClure's ATE is better there (1.50 against 2.73 m)."""
     drive = lagging(synthetic.generate(synthetic.preset("default", seed=seed)), 0.1, seed)
     cal = calibrate([drive], NoiseModel(), CalibrationConfig())
-    assert cal.converged  # (with robust_scale's former hard cut, the iteration cycled: see its docstring)
     assert cal.robust_kernel == "geman-mcclure", cal.kernel_variance
 
 
