@@ -136,7 +136,7 @@ def landmark_priors(k: int, landmark_ids, z: np.ndarray, camera: StereoCamera, p
     B = np.array([b.basis() for b in bearings]).reshape(-1, 3, 2)
     J = np.concatenate([np.swapaxes(B, 1, 2) @ (np.eye(3) - u[:, :, None] * u[:, None, :]) / r[:, None, None], u[:, None]], axis=1)
     cov = scale**2 * J @ C @ np.swapaxes(J, 1, 2)
-    return [gtsam.BearingRangeFactor3D(X(k), L(int(lid)), bearing, float(r_j), gtsam.noiseModel.Gaussian.Covariance(cov_j))
+    return [gtsam.BearingRangeFactor3D(X(k), L(int(lid)), bearing, float(r_j), gaussian(cov_j))
             for lid, bearing, r_j, cov_j in zip(landmark_ids, bearings, r, cov)]
 
 
