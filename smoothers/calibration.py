@@ -19,6 +19,11 @@ variance of its ``t_i`` (:func:`robust_scale`: outliers and the Huber tail do no
 
 Windows are independent problems, so their studentised residuals pool exactly. Re-solve with the
 new values and repeat until every fitted standard deviation changes by less than ``tolerance``.
+Where the map from values to rescaled values overshoots (a slope below -1 at its fixed point, as for
+the forward process noise on drives with lagging tracks, which otherwise settles into a two-cycle of
++-1%), a component's step turns against its last one: the share of the step applied is then halved,
+and doubled back (up to the whole step) while the steps keep their sign (the sign rule of Rprop,
+Riedmiller & Braun 1993). Convergence is judged on the whole step: the fixed point is the same.
 A component whose redundancy ``sum (1 - h_i)`` at the starting values is below ``min_redundancy`` (e.g.
 the process noise of a drive with almost no features) is not identifiable: it keeps its starting
 value and is reported.
@@ -295,20 +300,37 @@ def unweighted(r: np.ndarray, k: float) -> np.ndarray:
     return (e * np.maximum(1.0, norm / k)).ravel()
 
 
-TRIM = 3.0  # robust_scale keeps |t| <= TRIM times the MAD scale
-# E[t^2 | |t| <= c] for a standard normal: 1 - 2 c phi(c) / (2 Phi(c) - 1)
-_TRIM_CONSISTENCY = 1.0 - 2.0 * TRIM * np.exp(-0.5 * TRIM**2) / np.sqrt(2 * np.pi) / math.erf(TRIM / np.sqrt(2.0))
+TAPER = (2.5, 3.5)  # robust_scale weighs |t| by 1 up to the first, 0 from the second (in MAD-scales)
+
+
+def _taper(x: np.ndarray) -> np.ndarray:
+    """The weight of ``x = |t| / MAD-scale``: 1 up to ``TAPER[0]``, a raised cosine down to 0 at ``TAPER[1]``."""
+    a, b = TAPER
+    return np.where(x <= a, 1.0, np.where(x >= b, 0.0, 0.5 * (1.0 + np.cos(np.pi * (np.clip(x, a, b) - a) / (b - a)))))
+
+
+# E[w t^2] / E[w] for a standard normal t (whose MAD-scale is 1), by the trapezoidal rule on [0, TAPER[1]]
+_x = np.linspace(0.0, TAPER[1], 200001)
+_TAPER_CONSISTENCY = float(np.trapezoid(_taper(_x) * _x**2 * np.exp(-0.5 * _x**2), _x) / np.trapezoid(_taper(_x) * np.exp(-0.5 * _x**2), _x))
 
 
 def robust_scale(t: np.ndarray) -> float:
-    """The standard deviation of the Gaussian core of ``t``: the root mean square of the values within
-    ``TRIM`` MAD-scales (``1.4826 median |t|``), corrected for the truncation of a normal at that point.
-    Outliers beyond it do not count; on Gaussian data it is nearly as efficient as the plain RMS."""
+    """The standard deviation of the Gaussian core of ``t``: the weighted root mean square of the values,
+    with weight 1 within ``TAPER[0]`` MAD-scales (``1.4826 median |t|``) falling smoothly to 0 at
+    ``TAPER[1]``, corrected for what the weights take off a normal's variance. Outliers beyond it do not
+    count; on Gaussian data it is nearly as efficient as the plain RMS.
+
+    The taper is smooth so that the scale is a continuous function of the data: with a hard cut (at 3
+    MAD-scales) every value crossing it would move the scale by a step, and `calibrate`'s
+    fixed-point iteration cycled on drives with lagging tracks (the forward process noise alternating by
+    +-5% for all 30 iterations). With the taper and `calibrate`'s damping it converges in 7-11."""
     if not t.size:
         return float("nan")
     mad = MAD_TO_SIGMA * np.median(np.abs(t))
-    core = t[np.abs(t) <= TRIM * mad]
-    return float(np.sqrt(np.mean(core**2) / _TRIM_CONSISTENCY))
+    if mad == 0:
+        return 0.0  # (more than half the values are exactly 0)
+    w = _taper(np.abs(t) / mad)
+    return float(np.sqrt(np.sum(w * t**2) / np.sum(w) / _TAPER_CONSISTENCY))
 
 
 @dataclass
@@ -358,6 +380,7 @@ def calibrate(datasets: list[Dataset], noise: NoiseModel = NoiseModel(), config:
     redundancy, identifiable = {}, {c: False for c in COMPONENTS}
     tail = np.zeros(0)
     iteration = 0
+    gain, last_step = np.ones(13), np.zeros(13)  # per log-scale (7) and bias (6) step: the share applied
     for iteration in range(1, config.max_iterations + 1):
         current = dataclasses.replace(noise, process_noise=tuple(q), pixel_sigma=pixel, velocity_bias=tuple(bias))
         res, failed = _solve_windows(windows, current, config, progress)
@@ -382,7 +405,12 @@ def calibrate(datasets: list[Dataset], noise: NoiseModel = NoiseModel(), config:
         whole = (res.pixel_leverage.reshape(-1, 3) < config.max_leverage).all(axis=1)
         inside = np.repeat(whole & (pixel_error.max(axis=1) <= config.gate_px), 3)
         tail = res.pixel_unweighted[inside] / np.sqrt(1 - res.pixel_leverage[inside]) / scale[6]  # (3 n,), whole observations
-        q, pixel, bias = q * scale[:6] ** 2, pixel * scale[6], bias + step_bias
+        step = np.concatenate([np.log(scale), step_bias])
+        turned = step * last_step < 0  # a step against the last one: the map overshoots here
+        gain = np.where(turned, 0.5 * gain, np.minimum(1.0, 2.0 * gain))
+        last_step = step
+        applied = gain * step
+        q, pixel, bias = q * np.exp(2 * applied[:6]), pixel * np.exp(applied[6]), bias + applied[7:]
         for a, c in enumerate(COMPONENTS[:6]):  # what the data cannot tell keeps its starting value
             if not identifiable[c]:
                 q[a], bias[a] = noise.process_noise[a], noise.velocity_bias[a]

@@ -9,6 +9,7 @@ from vislam.core.datasets import synthetic
 from vislam.core.estimation import NoiseModel
 from vislam.smoothers.calibration import (
     GAUSSIAN_TAIL,
+    MAD_TO_SIGMA,
     CalibrationConfig,
     _leverages,
     asymptotic_variance,
@@ -55,6 +56,26 @@ def test_robust_scale_ignores_outliers():
     assert abs(robust_scale(t) - 1.0) < 0.05 < np.sqrt(np.mean(t**2)) - 1.0
 
 
+def test_robust_scale_is_continuous_in_the_data():
+    """One of 1000 values moved by 2e-6 anywhere across the taper (2.4-3.6 MAD-scales) moves the scale by
+    less than 1e-6 relative: its derivative there is about (w' x^2 + 2 w x) / sum(w t^2) ~ 0.02 per
+    MAD-scale. The hard cut at 3 MAD-scales it replaced (the same check on it below) jumps by about
+    (9 - 1) / 2n = 0.4%, and made `calibrate`'s iteration cycle."""
+    t = np.random.default_rng(0).normal(size=1000)
+    s = MAD_TO_SIGMA * np.median(np.abs(t))
+
+    def hard_cut(v):
+        return np.sqrt(np.mean(v[np.abs(v) <= 3.0 * s] ** 2))
+
+    def step(scale, x):
+        below, above = t.copy(), t.copy()
+        below[0], above[0] = x * s - 1e-6, x * s + 1e-6  # (t[0] stays above the median: the MAD is the same)
+        return abs(scale(above) / scale(below) - 1.0)
+
+    assert max(step(robust_scale, x) for x in np.linspace(2.4, 3.6, 25)) < 1e-6
+    assert step(hard_cut, 3.0) > 1e-3
+
+
 # A drive whose velocity noise is large against what the cameras resolve per frame, so that every
 # component keeps a redundancy of ~60% of the frames or more, and with a bias on every axis.
 DENSITY = (0.1, 0.05, 0.05, 0.003, 0.003, 0.003)
@@ -78,7 +99,7 @@ def test_calibration_recovers_the_noise_of_synthetic_drives(seed):
     assert np.all(r > 400)
     q = np.array(cal.noise.process_noise)
     assert np.all(np.abs(q / true_q - 1) < 4 * np.sqrt(2 / r)), (q / true_q, r)
-    assert abs(cal.noise.pixel_sigma - 1.0) < 4 * np.sqrt(1 / (2 * cal.redundancy["pixel"])) + 0.01
+    assert abs(cal.noise.pixel_sigma - 1.0) < 4 * np.sqrt(1 / (2 * cal.redundancy["pixel"]))
     tau = 1.0 / cfg.rate_hz
     np.testing.assert_array_less(np.abs(np.array(cal.noise.velocity_bias) - BIAS), 4 * np.sqrt(true_q / (tau * r)))
     # Gaussian pixels: Huber's asymptotic variance ~1.00 against Geman-McClure's ~1.17
@@ -97,7 +118,7 @@ def lagging(ds, fraction, seed):
     return replace(ds, observations=with_lag(ds.observations, repeated))
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("seed", [0] + [pytest.param(seed, marks=pytest.mark.slow) for seed in (1, 2)])
 @pytest.mark.parametrize("outliers", [0.0, 0.02])
 def test_huber_is_chosen_on_gaussian_pixels_and_gross_outliers(outliers, seed):
     """Gaussian pixels: Huber (V ~ 1.00 against Geman-McClure's ~1.17, which down-weights inliers).
@@ -120,6 +141,7 @@ def test_geman_mcclure_is_chosen_on_lagging_tracks(seed):
     (1.01 against 1.13) although Geman-McClure's ATE is better there (1.50 against 2.73 m)."""
     drive = lagging(synthetic.generate(synthetic.preset("default", seed=seed)), 0.1, seed)
     cal = calibrate([drive], NoiseModel(), CalibrationConfig())
+    assert cal.converged  # (with robust_scale's former hard cut, the iteration cycled: see its docstring)
     assert cal.robust_kernel == "geman-mcclure", cal.kernel_variance
 
 
@@ -155,6 +177,7 @@ def test_unweighted_undoes_gtsams_huber_weight():
         assert (np.linalg.norm(r[1]) > k) == (np.linalg.norm(r[0]) < np.linalg.norm(r[1]))  # weighted only beyond k
 
 
+@pytest.mark.slow
 def test_a_wrong_starting_noise_ends_at_the_same_fit(small_drive):
     """The fit is a fixed point of the data, not of where it starts: from 10x off in every value, the
     values the data tell agree within one standard error of the fit itself (sqrt(2 / r) relative for a
@@ -175,7 +198,7 @@ def test_cli_calibrate_writes_a_config_that_run_takes(tmp_path, capsys):
     out = tmp_path / "noise.toml"
     code = main(["calibrate", "synthetic-small", "--out", str(out)])
     text = capsys.readouterr().out
-    assert code in (0, 1) and "pixel_sigma" in text and out.exists()
+    assert code == 0 and "pixel_sigma" in text and out.exists() and "converged" in text  # exit 1: did not converge
     assert main(["dump-config", "--config", str(out)]) == 0
     dumped = capsys.readouterr().out
     fitted = [line for line in out.read_text().splitlines() if line.startswith("pixel_sigma")][0]
