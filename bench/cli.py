@@ -313,8 +313,9 @@ def cmd_consistency(args) -> int:
         consistency.write_report(stage, mc, cfg)
     lo, hi = mc["bounds"]
     for name, s in mc["summary"].items():
-        print(f"{name:10s} mean ANEES {s['anees_mean']:.2f} (95% bounds [{lo:.2f}, {hi:.2f}]), "
-              f"in bounds {100 * s['fraction_in_bounds']:.0f}% of the time")
+        print(f"{name:10s} mean ANEES {s['anees_mean']:.2f} (95% bounds of the mean [{s['mean_bounds'][0]:.2f}, "
+              f"{s['mean_bounds'][1]:.2f}]: {consistency.verdict(s)}), within one instant's bounds [{lo:.2f}, {hi:.2f}] "
+              f"{100 * s['fraction_in_bounds']:.0f}% of the time")
     print(f"report: {args.out / 'report.html'}")
     return 0
 

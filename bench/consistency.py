@@ -1,28 +1,40 @@
 """Consistency of the EKF with the smoother, and Monte Carlo NEES against ground truth.
 
-`compare` checks one run: per-pose ``d2`` of the EKF against the smoother's online estimate
-(median <= 5.35 and 95th percentile <= 12.59, those of chi2(6)), the fraction of common landmarks
-with ``d2 <= 9`` (>= 90%), the trajectory difference small against the travelled distance, and the
-EKF's pose covariance against the smoother's online marginal covariance at the same frames
-(`covariance_ratios`). Each failed check says what drifted.
+`compare` checks one run of the EKF against the smoother's online estimate on the same data; each
+limit below is derived, and a check that cannot run (no covariances, no marginals) is a failure.
 
 The d2 limits. Two estimates from the same data are not independent: with an efficient smoother
 and a consistent EKF, ``e = x_ekf - x_sm`` has covariance ``P_ekf - P_sm`` (Hausman 1978), so
 ``P_ekf^-1/2 e`` has a covariance ``I - P_ekf^-1/2 P_sm P_ekf^-1/2 <= I`` and ``d2 = e^T P_ekf^-1 e``
 is stochastically below chi2(6) (chi2(3) for a landmark). Its quantiles bound those of d2 from
-above: a d2 beyond them means the EKF's estimate moved away from the smoother's by more than its
-own covariance allows. Overconfidence with a small difference is the covariance check's to catch.
+above: the median of the per-pose d2 at most chi2(6)'s median, its 95th percentile at most chi2(6)'s.
+A landmark has ``d2 <= 9`` with probability at least ``F_chi2(3)(9) = 0.971``, so of n common
+landmarks at least the 1% binomial quantile of n draws at 0.971 do (`landmark_fraction_min`).
+
+The trajectory check. The position part of ``e`` has ``E|e_p|^2 <= tr P_pp`` (the EKF's position
+covariance), so ``|e_p|^2`` is a weighted sum of chi2(1) terms whose weights add up to at most
+``tr P_pp``. For a threshold beyond 1.54 times the total weight, such a sum exceeds it at most as
+often as one chi2(1) term carrying all the weight does (Szekely and Bakirov 2003), and the mean over
+frames is no wider than one frame: the RMS position difference over the run stays below
+``sqrt(chi2_1^-1(0.99)) = 2.58`` times the EKF's RMS position sigma ``sqrt(mean_k tr P_pp,k)``.
 
 The covariance check. On the same data the filtering posterior of pose k is one distribution; the
 EKF approximates it, the smoother (relinearising) computes it, so a consistent EKF has
 ``P_ekf ~ P_sm`` and an overconfident one ``P_ekf < P_sm`` along some direction. The generalised
 eigenvalues ``lambda`` of ``(P_ekf, P_sm)`` say by how much in each direction (``lambda = 1``: the
-same; ``0.5``: half the variance). The check asks the smallest of them, on the median sampled
-frame, to be at least ``1/sqrt(2)``: the geometric midpoint between a consistent filter (1) and one
-2x overconfident (0.5), so that a 2x shrink of a consistent EKF's covariance fails it. The same
-holds for the landmarks seen in the last frame, whose filtered and smoothed posteriors are one and
-the same (the 3x3 blocks against the smoother's final marginals, `landmark_covariance_ratios`). `monte_carlo` runs seeds of the synthetic generator and returns the
-ANEES over time of each EKF linearisation (`VARIANTS`) with its two-sided 95% chi-square bounds.
+same; ``0.5``: half the variance). The check asks the smallest of them, at every sampled frame, to
+be at least ``1/sqrt(2)``: the geometric midpoint between a consistent filter (1) and one 2x
+overconfident (0.5), so that a filter 2x overconfident at any sampled frame fails it. The same holds
+for the landmarks seen in the last frame, whose filtered and smoothed posteriors are one and the same
+(the 3x3 blocks against the smoother's final marginals, `landmark_covariance_ratios`); there the
+median over those landmarks is checked, since the EKF linearises a far landmark's triangulation once
+where the smoother relinearises it, so that one landmark at 60 m may differ by more than a 2x
+overconfident map does on the whole (measured: 0.698 for one of 20 on seed 2 of the small drive,
+where the invariant EKF passes every other check).
+
+`monte_carlo` runs seeds of the synthetic generator and returns the ANEES over time of each EKF
+linearisation (`VARIANTS`) with the two-sided 95% chi-square bounds of one instant, and tests the
+mean over time of the ANEES (`time_mean_bounds`).
 """
 
 from __future__ import annotations
@@ -31,6 +43,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import stats
 
 from vislam.bench import metrics
 from vislam.core import chi2
@@ -38,9 +51,10 @@ from vislam.core.estimation import Estimate
 
 D2_MEDIAN_MAX = round(chi2.quantile(0.5, 6), 2)  # 5.35: d2 is stochastically below chi2(6) (module docstring)
 D2_P95_MAX = round(chi2.quantile(0.95, 6), 2)  # 12.59
-LANDMARK_FRACTION_MIN = 0.90
-TRAJ_RMSE_FRACTION_MAX = 0.01  # of the travelled distance
-COVARIANCE_RATIO_MIN = 2.0**-0.5  # smallest generalised eigenvalue of (P_ekf, P_sm), median frame / landmark
+LANDMARK_D2 = 9.0  # a landmark's d2 <= 9 with probability >= chi2(3)'s 0.971 (module docstring)
+LANDMARK_ALPHA = 0.01  # the binomial quantile of the common landmarks' fraction (`landmark_fraction_min`)
+TRAJ_SIGMA_MAX = float(np.sqrt(chi2.quantile(0.99, 1)))  # 2.58: RMS position difference / the EKF's RMS position sigma
+COVARIANCE_RATIO_MIN = 2.0**-0.5  # smallest generalised eigenvalue of (P_ekf, P_sm): every frame, the median landmark
 FINAL_LANDMARKS = 20  # landmarks of the last frame whose smoother marginals the check computes
 VARIANTS = ("standard", "fej", "invariant")  # the EKF linearisations of the Monte Carlo (EKFConfig.linearisation)
 
@@ -51,9 +65,11 @@ class ConsistencyReport:
     d2_p95: float
     landmark_fraction: float
     traj_rmse_m: float
+    position_sigma_m: float  # the EKF's RMS position sigma, sqrt(mean_k tr P_pp,k)
     travelled_m: float
-    covariance_ratio: float | None = None  # median over sampled frames of the smallest eigenvalue of (P_ekf, P_sm)
-    landmark_covariance_ratio: float | None = None  # the same for the last frame's landmarks
+    landmarks_compared: int = 0
+    covariance_ratio: float | None = None  # the smallest eigenvalue of (P_ekf, P_sm) over the sampled frames
+    landmark_covariance_ratio: float | None = None  # the median over the last frame's landmarks of the same
     failures: list[str] = field(default_factory=list)
 
     @property
@@ -62,9 +78,21 @@ class ConsistencyReport:
 
     def __str__(self) -> str:
         head = (f"pose d2 median {self.d2_median:.3g}, p95 {self.d2_p95:.3g}; landmarks d2<=9 "
-                f"{100 * self.landmark_fraction:.1f}%; traj RMSE {self.traj_rmse_m:.3g} m over {self.travelled_m:.0f} m; "
+                f"{100 * self.landmark_fraction:.1f}%; traj RMSE {self.traj_rmse_m:.3g} m ({self.traj_rmse_m / self.position_sigma_m:.3g} "
+                f"sigma) over {self.travelled_m:.0f} m; "
                 f"covariance ratio poses {_g(self.covariance_ratio)}, landmarks {_g(self.landmark_covariance_ratio)}")
         return head if self.passed else head + "\n  " + "\n  ".join(self.failures)
+
+
+def landmark_fraction_min(n: int) -> float:
+    """The least fraction of ``n`` common landmarks with ``d2 <= 9`` that a consistent EKF shows: the
+    ``LANDMARK_ALPHA`` quantile of Binomial(n, F_chi2(3)(9)) over n (module docstring)."""
+    return float(stats.binom.ppf(LANDMARK_ALPHA, n, chi2.cdf(LANDMARK_D2, 3)) / n) if n else 1.0
+
+
+def position_sigma(ekf: Estimate) -> float:
+    """The EKF's RMS position sigma over the run, ``sqrt(mean_k tr P_pp,k)`` (m)."""
+    return float(np.sqrt(np.mean(np.trace(ekf.pose_cov[:, :3, :3], axis1=1, axis2=2))))
 
 
 def _g(value) -> str:
@@ -86,7 +114,7 @@ def final_landmarks(dataset, limit: int = FINAL_LANDMARKS) -> np.ndarray:
 def landmark_covariance_ratios(ekf: Estimate, smoother: Estimate) -> tuple[np.ndarray, np.ndarray]:
     """Ids (n,) where both have a 3x3 covariance and the generalised eigenvalues (n, 3) of (P_ekf, P_sm)."""
     common, ie, js = metrics.common_landmarks(ekf.landmark_ids, smoother.landmark_ids)
-    if smoother.landmark_cov is None or not common.size:
+    if smoother.landmark_cov is None or ekf.landmark_cov is None or not common.size:
         return np.zeros(0, dtype=np.int64), np.zeros((0, 3))
     ok = np.all(np.isfinite(smoother.landmark_cov[js]), axis=(1, 2)) & np.all(np.isfinite(ekf.landmark_cov[ie]), axis=(1, 2))
     return common[ok], generalised_eigenvalues(ekf.landmark_cov[ie[ok]], smoother.landmark_cov[js[ok]])
@@ -96,7 +124,7 @@ def covariance_ratios(ekf: Estimate, smoother: Estimate) -> tuple[np.ndarray, np
     """Frames (n,) where the smoother has its online pose covariance (not frame 0, the shared prior)
     and the generalised eigenvalues (n, 6) of ``(P_ekf, P_sm)`` there, ascending: the eigenvalues of
     ``L^-1 P_ekf L^-T`` with ``P_sm = L L^T``."""
-    if smoother.pose_cov is None:
+    if smoother.pose_cov is None or ekf.pose_cov is None:
         return np.zeros(0, dtype=np.int64), np.zeros((0, 6))
     frames = np.flatnonzero(np.all(np.isfinite(smoother.pose_cov), axis=(1, 2)))
     frames = frames[frames > 0]
@@ -104,49 +132,56 @@ def covariance_ratios(ekf: Estimate, smoother: Estimate) -> tuple[np.ndarray, np
 
 
 def compare(ekf: Estimate, smoother: Estimate) -> ConsistencyReport:
-    """EKF (with covariances) against the smoother's online estimate."""
+    """EKF (with covariances) against the smoother's online estimate: every check of the module docstring."""
     diff = metrics.ekf_vs_smoother(ekf, smoother)
     d2, lm_d2, common = diff.pose_d2, diff.landmark_d2, diff.landmark_ids
     report = ConsistencyReport(
         d2_median=float(np.median(d2)), d2_p95=float(np.percentile(d2, 95)),
-        landmark_fraction=float(np.mean(lm_d2 <= 9.0)) if common.size else 0.0,
-        traj_rmse_m=float(np.sqrt(np.mean(diff.position**2))),
-        travelled_m=float(metrics.travelled(smoother.world_T_imu)[-1]),
+        landmark_fraction=float(np.mean(lm_d2 <= LANDMARK_D2)) if common.size else 0.0,
+        traj_rmse_m=float(np.sqrt(np.mean(diff.position**2))), position_sigma_m=position_sigma(ekf),
+        travelled_m=float(metrics.travelled(smoother.world_T_imu)[-1]), landmarks_compared=int(common.size),
     )
     frames, ratios = covariance_ratios(ekf, smoother)
     if frames.size:
-        report.covariance_ratio = float(np.median(ratios[:, 0]))
+        report.covariance_ratio = float(ratios[:, 0].min())
     lm_ids, lm_ratios = landmark_covariance_ratios(ekf, smoother)
     if lm_ids.size:
         report.landmark_covariance_ratio = float(np.median(lm_ratios[:, 0]))
     worst = int(np.argmax(d2))
+    fail = report.failures.append
     if report.d2_median > D2_MEDIAN_MAX:
-        report.failures.append(f"pose d2 median {report.d2_median:.3g} > {D2_MEDIAN_MAX}: the EKF's poses drifted from "
-                               f"the smoother relative to its own covariance (worst frame {worst}, d2 {d2[worst]:.3g})")
+        fail(f"pose d2 median {report.d2_median:.3g} > {D2_MEDIAN_MAX}: the EKF's poses drifted from "
+             f"the smoother relative to its own covariance (worst frame {worst}, d2 {d2[worst]:.3g})")
     if report.d2_p95 > D2_P95_MAX:
-        report.failures.append(f"pose d2 95th percentile {report.d2_p95:.3g} > {D2_P95_MAX}: the EKF is overconfident "
-                               f"or off on some frames (worst frame {worst}, d2 {d2[worst]:.3g})")
+        fail(f"pose d2 95th percentile {report.d2_p95:.3g} > {D2_P95_MAX}: the EKF is overconfident "
+             f"or off on some frames (worst frame {worst}, d2 {d2[worst]:.3g})")
     if not common.size:
-        report.failures.append("no landmark in common between the EKF and the smoother")
-    elif report.landmark_fraction < LANDMARK_FRACTION_MIN:
+        fail("no landmark in common between the EKF and the smoother: the map check did not run")
+    elif report.landmark_fraction < landmark_fraction_min(common.size):
         bad = common[np.argsort(lm_d2)[-3:]]
-        report.failures.append(f"only {100 * report.landmark_fraction:.1f}% of {common.size} common landmarks have "
-                               f"d2 <= 9 (< {100 * LANDMARK_FRACTION_MIN:.0f}%): the EKF's map drifted (worst ids {bad.tolist()})")
+        fail(f"only {100 * report.landmark_fraction:.1f}% of {common.size} common landmarks have d2 <= 9 "
+             f"(< {100 * landmark_fraction_min(common.size):.1f}%): the EKF's map drifted (worst ids {bad.tolist()})")
     if not frames.size:
-        report.failures.append("the smoother has no online pose covariances (ISAM2Config.online_covariance_every)")
+        fail("the pose covariance check did not run: the smoother has no online pose covariances "
+             "(ISAM2Config.online_covariance_every)")
     elif report.covariance_ratio < COVARIANCE_RATIO_MIN:
         worst_k = int(frames[np.argmin(ratios[:, 0])])
-        report.failures.append(f"the EKF's pose covariance is below the smoother's by more than sqrt(2) in some direction "
-                               f"(median smallest generalised eigenvalue {report.covariance_ratio:.3g} < "
-                               f"{COVARIANCE_RATIO_MIN:.3g}): overconfident (worst frame {worst_k}, {ratios[:, 0].min():.3g})")
-    if report.landmark_covariance_ratio is not None and report.landmark_covariance_ratio < COVARIANCE_RATIO_MIN:
+        low = int(np.count_nonzero(ratios[:, 0] < COVARIANCE_RATIO_MIN))
+        fail(f"the EKF's pose covariance is below the smoother's by more than sqrt(2) in some direction at {low} of "
+             f"{frames.size} sampled frames (smallest generalised eigenvalue {report.covariance_ratio:.3g} < "
+             f"{COVARIANCE_RATIO_MIN:.3g} at frame {worst_k}): overconfident")
+    if not lm_ids.size:
+        fail("the landmark covariance check did not run: no landmark of the last frame has a covariance in both "
+             "(smoother marginals or EKF covariances missing)")
+    elif report.landmark_covariance_ratio < COVARIANCE_RATIO_MIN:
         worst_id = int(lm_ids[np.argmin(lm_ratios[:, 0])])
-        report.failures.append(f"the EKF's landmark covariances are below the smoother's by more than sqrt(2) in some "
-                               f"direction (median smallest generalised eigenvalue {report.landmark_covariance_ratio:.3g} "
-                               f"< {COVARIANCE_RATIO_MIN:.3g} over {lm_ids.size} landmarks of the last frame; worst id {worst_id})")
-    if report.traj_rmse_m > TRAJ_RMSE_FRACTION_MAX * max(report.travelled_m, 1.0):
-        report.failures.append(f"trajectory difference RMSE {report.traj_rmse_m:.3g} m exceeds "
-                               f"{100 * TRAJ_RMSE_FRACTION_MAX:.0f}% of the {report.travelled_m:.0f} m travelled")
+        low = int(np.count_nonzero(lm_ratios[:, 0] < COVARIANCE_RATIO_MIN))
+        fail(f"the EKF's landmark covariances are below the smoother's by more than sqrt(2) in some direction "
+             f"(median smallest generalised eigenvalue {report.landmark_covariance_ratio:.3g} < {COVARIANCE_RATIO_MIN:.3g} "
+             f"over {lm_ids.size} landmarks of the last frame, {low} below; worst id {worst_id})")
+    if not report.traj_rmse_m <= TRAJ_SIGMA_MAX * report.position_sigma_m:
+        fail(f"trajectory difference RMSE {report.traj_rmse_m:.3g} m is {report.traj_rmse_m / report.position_sigma_m:.3g} "
+             f"times the EKF's RMS position sigma {report.position_sigma_m:.3g} m (> {TRAJ_SIGMA_MAX:.2f})")
     return report
 
 
@@ -165,39 +200,58 @@ def matched_drive(noise, seed: int, frames: int | None = None, landmark_range: f
 
 
 def nees_run(args) -> np.ndarray:
-    """One Monte Carlo task: the pose NEES over time of one EKF linearisation on one seed's drive."""
+    """One Monte Carlo task: the pose NEES over time of one EKF linearisation on one seed's drive, the
+    drive simulated with ``drive_noise`` and the EKF run with ``cfg.noise``."""
     from vislam.bench import runner
 
-    seed, variant, cfg, frames, landmark_range = args
-    dataset = matched_drive(cfg.noise, seed, frames, landmark_range)
+    seed, variant, cfg, frames, landmark_range, drive_noise = args
+    dataset = matched_drive(drive_noise, seed, frames, landmark_range)
     run_cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, mode="slam", linearisation=variant))
     est = runner.run(dataset, "ekf", run_cfg, progress=False).estimate
     return metrics.pose_d2(est.world_T_imu, est.pose_cov, dataset.gt_world_T_imu)
 
 
+def time_mean_bounds(run_means: np.ndarray, dof: int = 6, level: float = 0.95) -> tuple[float, float]:
+    """Two-sided bounds of the mean over time of the ANEES, ``mean_i X_i`` with ``X_i`` run i's NEES
+    averaged over its frames. The runs are independent and, for a consistent filter, each ``X_i`` has
+    mean ``dof``; the frames of one run are not (its NEES wanders slowly), so the spread of ``X_i`` is
+    taken from the runs: ``dof +- t_(N-1)((1 + level) / 2) s / sqrt(N)``, ``s`` their sample standard
+    deviation (Student's t test of the mean)."""
+    n = len(run_means)
+    half = stats.t.ppf(0.5 + level / 2.0, n - 1) * np.std(run_means, ddof=1) / np.sqrt(n)
+    return dof - half, dof + half
+
+
 def monte_carlo(cfg, runs: int, jobs: int = 1, frames: int | None = None, variants=VARIANTS,
-                landmark_range: float | None = None, scheduler: str | None = None) -> dict:
-    """ANEES over time of each EKF linearisation over ``runs`` seeds, with the 95% chi-square bounds.
-    Each (seed, linearisation) is a task, run here, on ``jobs`` local Dask workers or on the cluster at
-    ``scheduler`` (`vislam.bench.parallel`)."""
+                landmark_range: float | None = None, scheduler: str | None = None, drive_noise=None) -> dict:
+    """ANEES over time of each EKF linearisation over seeds ``0..runs-1``, with the 95% bounds of one
+    instant (`chi2.mean_bounds`) and the test of its mean over time (`time_mean_bounds`). The drives
+    are simulated with ``drive_noise`` (default: ``cfg.noise``, the matched case), the EKF runs with
+    ``cfg.noise``. Each (seed, linearisation) is a task, run here, on ``jobs`` local Dask workers or on
+    the cluster at ``scheduler`` (`vislam.bench.parallel`)."""
     from vislam.bench import parallel
 
-    tasks = [(seed, variant, cfg, frames, landmark_range) for seed in range(runs) for variant in variants]
+    drive_noise = cfg.noise if drive_noise is None else drive_noise
+    tasks = [(seed, variant, cfg, frames, landmark_range, drive_noise) for seed in range(runs) for variant in variants]
     d2 = {}
     with parallel.Pool(jobs, scheduler) as pool:
         for i, result in pool.as_completed(nees_run, tasks):
             if isinstance(result, BaseException):
                 raise result
             d2[tasks[i][:2]] = result
-    t = matched_drive(cfg.noise, 0, frames, landmark_range).timestamps
+    t = matched_drive(drive_noise, 0, frames, landmark_range).timestamps
     lo, hi = chi2.mean_bounds(6, runs)
     out = {"runs": runs, "bounds": (lo, hi), "t": t - t[0], "anees": {}, "summary": {},
            "landmark_range_m": float(_default_range() if landmark_range is None else landmark_range),
-           "init_max_depth_m": cfg.noise.init_max_depth, "init_sightings": cfg.noise.init_sightings}
+           "matched": drive_noise == cfg.noise, "init_max_depth_m": cfg.noise.init_max_depth, "init_sightings": cfg.noise.init_sightings}
     for name in variants:
-        anees = np.mean([d2[seed, name] for seed in range(runs)], axis=0)
+        per_run = np.array([d2[seed, name] for seed in range(runs)])
+        anees = per_run.mean(axis=0)
+        mean_lo, mean_hi = time_mean_bounds(per_run.mean(axis=1))
         out["anees"][name] = anees
         out["summary"][name] = {"anees_mean": float(anees.mean()), "anees_final": float(anees[-1]),
+                                "mean_bounds": [float(mean_lo), float(mean_hi)],
+                                "passed": bool(mean_lo <= anees.mean() <= mean_hi),
                                 "fraction_in_bounds": float(np.mean((anees >= lo) & (anees <= hi)))}
     return out
 
@@ -214,9 +268,15 @@ def setup_text(mc: dict) -> str:
     if mc.get("init_sightings", 1) > 1:
         init += (f", each landmark initialised at its sighting {mc['init_sightings']}, at the Gauss-Newton point of its first "
                  f"{mc['init_sightings']}")
-    return (f"{mc['runs']} seeds of the synthetic drive with noise matched to the noise model (no bias), landmarks "
-            f"seen up to {mc['landmark_range_m']:g} m{init}. Pose NEES (6 dof) averaged over runs; two-sided 95% "
-            f"bounds [{mc['bounds'][0]:.2f}, {mc['bounds'][1]:.2f}].")
+    noise = "matched to the noise model" if mc.get("matched", True) else "other than the EKF's noise model"
+    return (f"Seeds 0-{mc['runs'] - 1} of the synthetic drive with noise {noise} (no bias), landmarks "
+            f"seen up to {mc['landmark_range_m']:g} m{init}. Pose NEES (6 dof) averaged over runs, with the two-sided "
+            f"95% bounds of one instant [{mc['bounds'][0]:.2f}, {mc['bounds'][1]:.2f}]; its mean over time is tested "
+            f"against 6 with Student's t over the runs' own time means (95%, two-sided).")
+
+
+def verdict(summary: dict) -> str:
+    return "consistent" if summary["passed"] else ("overconfident" if summary["anees_mean"] > 6 else "underconfident")
 
 
 def write_report(out, mc: dict, cfg) -> None:
@@ -243,19 +303,23 @@ def write_report(out, mc: dict, cfg) -> None:
                                                 "init_max_depth_m": mc["init_max_depth_m"], "init_sightings": mc["init_sightings"],
                                                 "t": mc["t"], "anees": mc["anees"]})
     (out / "config.toml").write_text(config.to_toml(cfg))
-    header = "| EKF linearisation | mean ANEES | final ANEES | time in bounds |\n|---|---|---|---|\n"
-    rows = "".join(f"| {name} | {s['anees_mean']:.2f} | {s['anees_final']:.2f} | {100 * s['fraction_in_bounds']:.0f}% |\n"
+    header = ("| EKF linearisation | mean ANEES | its 95% bounds | verdict | final ANEES | time in bounds |\n"
+              "|---|---|---|---|---|---|\n")
+    rows = "".join(f"| {name} | {s['anees_mean']:.2f} | [{s['mean_bounds'][0]:.2f}, {s['mean_bounds'][1]:.2f}] | "
+                   f"{verdict(s)} | {s['anees_final']:.2f} | {100 * s['fraction_in_bounds']:.0f}% |\n"
                    for name, s in mc["summary"].items())
     text = f"# vislam consistency: Monte Carlo NEES\n\n{setup_text(mc)}\n\n{header}{rows}\n![ANEES over time](anees.png)\n"
     (out / "report.md").write_text(text)
     img = base64.b64encode((out / "anees.png").read_bytes()).decode()
-    html_rows = "".join(f"<tr><td>{n}</td><td>{s['anees_mean']:.2f}</td><td>{s['anees_final']:.2f}</td>"
+    html_rows = "".join(f"<tr><td>{n}</td><td>{s['anees_mean']:.2f}</td><td>[{s['mean_bounds'][0]:.2f}, "
+                        f"{s['mean_bounds'][1]:.2f}]</td><td>{verdict(s)}</td><td>{s['anees_final']:.2f}</td>"
                         f"<td>{100 * s['fraction_in_bounds']:.0f}%</td></tr>" for n, s in mc["summary"].items())
     (out / "report.html").write_text(
         "<!doctype html><html><head><meta charset='utf-8'><title>vislam consistency</title></head><body "
         "style='font-family:sans-serif;max-width:900px;margin:2em auto'><h1>Monte Carlo NEES</h1>"
         f"<p>{html.escape(setup_text(mc))}</p>"
-        "<table border=1 cellpadding=4><tr><th>EKF linearisation</th><th>mean ANEES</th><th>final ANEES</th><th>time in bounds</th></tr>"
+        "<table border=1 cellpadding=4><tr><th>EKF linearisation</th><th>mean ANEES</th><th>its 95% bounds</th>"
+        "<th>verdict</th><th>final ANEES</th><th>time in bounds</th></tr>"
         f"{html_rows}</table><img style='max-width:100%' src='data:image/png;base64,{img}'></body></html>")
 
 
@@ -327,7 +391,7 @@ def write_check(out, name: str, report: ConsistencyReport, ekf: Estimate, smooth
         ax.semilogy(frames, ratios[:, 0], "o-", ms=3, color="tab:blue", label="smallest eigenvalue of (P_ekf, P_sm)")
         ax.semilogy(frames, ratios[:, -1], "o-", ms=3, color="tab:gray", label="largest")
     ax.axhline(1.0, color="black", lw=0.8)
-    ax.axhline(COVARIANCE_RATIO_MIN, color="tab:red", ls="--", label="limit 1/√2 (median frame)")
+    ax.axhline(COVARIANCE_RATIO_MIN, color="tab:red", ls="--", label="limit 1/√2 (every frame)")
     ax.set_xlabel("frame"), ax.set_ylabel("variance ratio"), ax.legend(fontsize=7)
     figs.append(("covariance_ratio.png", "Generalised eigenvalues of the EKF's pose covariance against the smoother's "
                                          "online marginal at the sampled frames: below 1, the EKF is more confident."))
@@ -335,24 +399,28 @@ def write_check(out, name: str, report: ConsistencyReport, ekf: Estimate, smooth
     linearisation = cfg.ekf.linearisation
     summary = {"dataset": name, "linearisation": linearisation, "passed": report.passed, "failures": report.failures,
                "d2_median": report.d2_median, "d2_p95": report.d2_p95, "landmark_fraction": report.landmark_fraction,
-               "traj_rmse_m": report.traj_rmse_m, "travelled_m": report.travelled_m,
+               "landmarks_compared": report.landmarks_compared, "traj_rmse_m": report.traj_rmse_m,
+               "position_sigma_m": report.position_sigma_m, "travelled_m": report.travelled_m,
                "covariance_ratio": report.covariance_ratio, "landmark_covariance_ratio": report.landmark_covariance_ratio,
                "limits": {"d2_median_max": D2_MEDIAN_MAX, "d2_p95_max": D2_P95_MAX,
-                          "landmark_fraction_min": LANDMARK_FRACTION_MIN, "traj_rmse_fraction_max": TRAJ_RMSE_FRACTION_MAX,
+                          "landmark_fraction_min": landmark_fraction_min(report.landmarks_compared),
+                          "traj_rmse_sigma_max": TRAJ_SIGMA_MAX,
                           "covariance_ratio_min": COVARIANCE_RATIO_MIN}}
     files.write_json(out / "consistency.json", summary)
     (out / "config.toml").write_text(config.to_toml(matched(cfg, len(ekf.world_T_imu))))
     rows = [("pose d² median", f"{report.d2_median:.3g}", f"≤ {D2_MEDIAN_MAX}"),
             ("pose d² 95th percentile", f"{report.d2_p95:.3g}", f"≤ {D2_P95_MAX}"),
-            ("landmarks with d² ≤ 9", f"{100 * report.landmark_fraction:.1f}%", f"≥ {100 * LANDMARK_FRACTION_MIN:.0f}%"),
-            ("trajectory difference RMSE", f"{report.traj_rmse_m:.3g} m", f"≤ {100 * TRAJ_RMSE_FRACTION_MAX:.0f}% of {report.travelled_m:.0f} m"),
-            ("covariance ratio (median frame, smallest eigenvalue)",
+            (f"landmarks with d² ≤ 9 (of {report.landmarks_compared})", f"{100 * report.landmark_fraction:.1f}%",
+             f"≥ {100 * landmark_fraction_min(report.landmarks_compared):.1f}%"),
+            ("trajectory difference RMSE", f"{report.traj_rmse_m:.3g} m",
+             f"≤ {TRAJ_SIGMA_MAX:.2f} × the EKF's RMS position sigma {report.position_sigma_m:.3g} m"),
+            ("covariance ratio (smallest eigenvalue, every sampled frame)",
              _g(report.covariance_ratio), f"≥ 1/√2 = {COVARIANCE_RATIO_MIN:.3f}"),
-            ("landmark covariance ratio (last frame's landmarks, median)", _g(report.landmark_covariance_ratio),
+            ("landmark covariance ratio (smallest eigenvalue, median over the last frame's landmarks)", _g(report.landmark_covariance_ratio),
              f"≥ 1/√2 = {COVARIANCE_RATIO_MIN:.3f}")]
     verdict = "all checks pass" if report.passed else "FAILED: " + "; ".join(report.failures)
     title = f"vislam consistency: the {linearisation} EKF against iSAM2 on {name}"
-    md = [f"# {title}", "", __doc__.split("The covariance check.")[1].strip().replace("\n", " "), "", verdict, "",
+    md = [f"# {title}", "", __doc__.split("The covariance check.")[1].split("`monte_carlo`")[0].strip().replace("\n", " "), "", verdict, "",
           "| check | value | limit |", "|---|---|---|"] + [f"| {a} | {b} | {c} |" for a, b, c in rows] + [""]
     md += [f"![{c}]({f})\n\n*{c}*\n" for f, c in figs]
     (out / "report.md").write_text("\n".join(md))

@@ -13,6 +13,7 @@ smoother's, and the covariance checks are what catch it.
 """
 
 import dataclasses
+import itertools
 import json
 import tomllib
 from unittest import mock
@@ -76,20 +77,66 @@ def test_consistent_ekf_agrees_with_the_smoother(runs, linearisation, request):
     assert report.passed, str(report)
 
 
+def too_tight(noise, factor=0.5):
+    """A noise model ``factor`` times too tight: every process noise density and the pixel variance
+    scaled by it (a realistic fault: a noise model copied from a cleaner sensor)."""
+    return dataclasses.replace(noise, process_noise=tuple(factor * q for q in noise.process_noise),
+                               pixel_sigma=noise.pixel_sigma * factor**0.5)
+
+
+@pytest.fixture(scope="module")
+def tight_runs(fixed_drive):
+    """The consistent EKFs on the fixed drive and on kitti00-vo, run with a noise model 2x too tight."""
+    kitti = datasets.load("kitti00-vo", feature_stride=3), matched_config(max_depth=25.0)
+    out = {}
+    for drive, (dataset, cfg) in {"fixed_runs": (fixed_drive, CFG), "kitti_runs": kitti}.items():
+        for lin in CONSISTENT:
+            cfg_lin = with_linearisation(cfg, lin)
+            out[drive, lin] = runner.run(dataset, "ekf", dataclasses.replace(cfg_lin, noise=too_tight(cfg.noise))).estimate
+    return out
+
+
 @pytest.mark.parametrize("linearisation", CONSISTENT)
 @pytest.mark.parametrize("runs", ["fixed_runs", "kitti_runs"])
-def test_a_2x_overconfident_ekf_fails_the_covariance_check(runs, linearisation, request):
-    """Halving a consistent EKF's covariance (a realistic fault: a process or pixel noise model 2x too
-    tight) must trip the covariance check on every drive, where the unshrunk filter passes it."""
-    runs = request.getfixturevalue(runs)
-    ekf = runs[linearisation]
-    baseline = consistency.compare(ekf, runs["isam2"])
-    shrunk = consistency.compare(dataclasses.replace(ekf, pose_cov=ekf.pose_cov / 2.0), runs["isam2"])
-    assert baseline.covariance_ratio >= consistency.COVARIANCE_RATIO_MIN
-    assert any("covariance is below the smoother's" in f for f in shrunk.failures), str(shrunk)
-    shrunk = consistency.compare(dataclasses.replace(ekf, landmark_cov=ekf.landmark_cov / 2.0), runs["isam2"])
-    assert baseline.landmark_covariance_ratio >= consistency.COVARIANCE_RATIO_MIN
-    assert any("landmark covariances are below" in f for f in shrunk.failures), str(shrunk)
+def test_an_ekf_run_with_its_noise_model_2x_too_tight_fails_the_covariance_checks(runs, linearisation, request, tight_runs):
+    """The consistent EKFs run with the process noise halved and the pixel sigma over sqrt(2), the
+    smoother with the noise model the data have: the pose and the landmark covariance checks trip on
+    both drives, where the same EKF with the right noise model passes them (above)."""
+    report = consistency.compare(tight_runs[runs, linearisation], request.getfixturevalue(runs)["isam2"])
+    assert any("pose covariance is below the smoother's" in f for f in report.failures), str(report)
+    assert any("landmark covariances are below" in f for f in report.failures), str(report)
+
+
+def test_overconfidence_late_in_the_run_fails_the_covariance_check(fixed_runs):
+    """Every sampled frame is checked, not a typical one: an EKF 2x overconfident over the last third of
+    the drive only fails (the median frame is untouched)."""
+    ekf, sm = fixed_runs["invariant"], fixed_runs["isam2"]
+    late = ekf.pose_cov.copy()
+    late[2 * len(late) // 3:] /= 2.0
+    assert consistency.compare(ekf, sm).passed
+    report = consistency.compare(dataclasses.replace(ekf, pose_cov=late), sm)
+    assert [f for f in report.failures if "pose covariance is below" in f] == report.failures, str(report)
+
+
+def test_a_check_that_cannot_run_is_a_failure(fixed_runs):
+    """Without the smoother's marginals (or the EKF's covariances) the covariance checks fail and say
+    they did not run."""
+    ekf, sm = fixed_runs["invariant"], fixed_runs["isam2"]
+    report = consistency.compare(ekf, dataclasses.replace(sm, landmark_cov=None))
+    assert report.failures == [f for f in report.failures if "landmark covariance check did not run" in f] != [], report
+    report = consistency.compare(ekf, dataclasses.replace(sm, pose_cov=None))
+    assert any("pose covariance check did not run" in f for f in report.failures), report
+
+
+def test_the_landmark_fraction_limit_is_the_binomial_quantile_of_chi2_3():
+    """``P(chi2_3 <= 9) = 0.9707``; of n landmarks at least the 1% binomial quantile, by direct summation."""
+    from math import comb
+
+    p = 0.9707091134651118
+    for n in (20, 204, 1000):
+        cdf = itertools.accumulate(comb(n, i) * p**i * (1 - p) ** (n - i) for i in range(n + 1))
+        k = next(k for k, c in enumerate(cdf) if c >= 0.01)
+        assert consistency.landmark_fraction_min(n) == pytest.approx(k / n, abs=1e-12)
 
 
 @pytest.mark.parametrize("runs", ["fixed_runs", "kitti_runs"])
@@ -110,23 +157,6 @@ def test_covariance_ratios_are_the_generalised_eigenvalues(fixed_runs):
     np.testing.assert_allclose(ratios[3], lam, rtol=1e-8)
 
 
-# A 10x shrunk covariance trips the covariance checks of every linearisation, and the d2 tail and
-# map checks of the standard EKF, which sits nearer their limits.
-SHRUNK_TRIPS = {"standard": ("pose d2 median", "common landmarks"), "fej": ("covariance is below", "landmark covariances"),
-                "invariant": ("covariance is below", "landmark covariances")}
-
-
-@pytest.mark.parametrize("linearisation", LINEARISATIONS)
-def test_check_fails_for_an_overconfident_ekf(fixed_runs, linearisation):
-    ekf = fixed_runs[linearisation]
-    baseline = consistency.compare(ekf, fixed_runs["isam2"])
-    shrunk = dataclasses.replace(ekf, pose_cov=ekf.pose_cov / 10.0, landmark_cov=ekf.landmark_cov / 10.0)
-    report = consistency.compare(shrunk, fixed_runs["isam2"])
-    for check in SHRUNK_TRIPS[linearisation]:
-        assert not any(check in f for f in baseline.failures), baseline
-        assert any(check in f for f in report.failures), report
-
-
 @pytest.mark.parametrize("linearisation", CONSISTENT)
 def test_check_fails_for_a_sign_flipped_jacobian(fixed_drive, fixed_runs, linearisation):
     camera_jacobians, invariant_jacobians = StereoCamera.jacobians, invariant.jacobians
@@ -143,17 +173,17 @@ def test_check_fails_for_a_sign_flipped_jacobian(fixed_drive, fixed_runs, linear
             mock.patch.object(invariant, "jacobians", flipped_invariant):
         corrupted = runner.run(fixed_drive, "ekf", with_linearisation(CFG, linearisation)).estimate
     report = consistency.compare(corrupted, fixed_runs["isam2"])
-    # (The shared outlier test rejects what the flipped Jacobian corrupts most: the FEJ trajectory stays
-    # within 1% of the distance, 0.71 m of 87 m, so the trajectory check need not trip.)
-    for check in ("pose d2 median", "95th percentile", "common landmarks", "covariance is below"):
+    for check in ("pose d2 median", "95th percentile", "common landmarks", "covariance is below", "trajectory difference"):
         assert any(check in f for f in report.failures), report
 
 
-# Seeds of the Monte Carlo tests. The mean over time of the ANEES of N runs lies within the two-sided
-# 95% bounds of one instant's ANEES, chi2(6N)/N (the time average only narrows it), so a consistent EKF
-# passes. A covariance shrunk by a factor c multiplies the ANEES by c: from 6, c = 1.7 gives 10.2, above
-# N = 10's upper bound 8.33 but within N = 3's 10.5 (three runs could miss it). Measured on seeds 0-9:
-# fej 6.84 and invariant 6.78, shrunk 11.6 and 11.5.
+# The Monte Carlo runs seeds 0..N-1. Its statistic is the mean over time of the ANEES; each run's own
+# time mean X_i has mean 6 for a consistent filter, and the runs are independent, so the mean is
+# tested with Student's t over the X_i (`consistency.time_mean_bounds`, 95% two-sided: a consistent
+# EKF fails it 1 time in 20). N = 10 seeds: the X_i of the 120-frame drive with landmarks to 20 m
+# spread by s ~ 2.8 (the NEES of a run wanders slowly), so the bounds are about 6 +- 2; an EKF 2x
+# overconfident doubles the NEES to ~12, outside them. Measured: fej 6.84 and invariant 6.76, with
+# the noise model 2x too tight 13.8 and 13.7.
 MC_RUNS = 10
 
 
@@ -169,43 +199,46 @@ def test_monte_carlo_cli(tmp_path, capsys):
     report = (out / "report.md").read_text()
     assert f"[{lo:.2f}, {hi:.2f}]" in report and "up to 20 m" in report
     assert "ekf" in tomllib.loads((out / "config.toml").read_text())
-    summary = json.loads((out / "consistency.json").read_text())["summary"]
-    for name in CONSISTENT:  # even over 12 s the standard EKF's overconfidence shows
-        assert summary[name]["anees_mean"] < summary["standard"]["anees_mean"]
-        assert lo <= summary[name]["anees_mean"] <= hi
+    written = json.loads((out / "consistency.json").read_text())
+    summary, anees = written["summary"], written["anees"]
+    for name in CONSISTENT:  # the configuration that ships, on drives matched to its noise model
+        assert summary[name]["passed"], (name, summary[name])
+        assert summary[name]["anees_mean"] == pytest.approx(np.mean(anees[name]), rel=1e-12)
+    assert not summary["standard"]["passed"]  # even over 12 s its overconfidence shows (8.7)
 
 
-def test_the_monte_carlo_bounds_catch_a_1_7x_overconfident_ekf(monkeypatch):
-    """The test above, with every pose covariance of the EKF divided by 1.7 (runs here, in order)."""
-    run = runner.run
-
-    def overconfident(*args, **kwargs):
-        result = run(*args, **kwargs)
-        result.estimate.pose_cov = result.estimate.pose_cov / 1.7
-        return result
-
-    monkeypatch.setattr(runner, "run", overconfident)
-    mc = consistency.monte_carlo(config.resolve(), MC_RUNS, frames=120, variants=CONSISTENT, landmark_range=20.0)
-    lo, hi = mc["bounds"]
+def test_the_monte_carlo_catches_an_ekf_whose_noise_model_is_2x_too_tight():
+    """The drives simulated with the configured noise, the EKF run with every process noise density
+    halved and the pixel sigma over sqrt(2): the mean ANEES leaves its bounds (seeds 0..9, above)."""
+    cfg = config.resolve()
+    tight = dataclasses.replace(cfg, noise=too_tight(cfg.noise))
+    mc = consistency.monte_carlo(tight, MC_RUNS, jobs=2, frames=120, variants=CONSISTENT, landmark_range=20.0,
+                                 drive_noise=cfg.noise)
     for name in CONSISTENT:
-        assert mc["summary"][name]["anees_mean"] > hi, (name, mc["summary"][name])
+        s = mc["summary"][name]
+        assert not s["passed"] and s["anees_mean"] > s["mean_bounds"][1], (name, s)
+    assert "other than the EKF's noise model" in consistency.setup_text(mc)
 
 
+def test_the_time_mean_bounds_are_students_t():
+    """``6 +- t_(N-1)(0.975) s / sqrt(N)``: against the t quantile of a tabulated case (N = 10: 2.2622)."""
+    x = np.array([11.89, 8.05, 2.41, 6.04, 8.53, 3.07, 5.49, 6.02, 7.7, 9.18])
+    lo, hi = consistency.time_mean_bounds(x)
+    half = 2.262157 * np.std(x, ddof=1) / np.sqrt(10)
+    assert (lo, hi) == pytest.approx((6 - half, 6 + half), rel=1e-6)
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("sightings", [2, 1])
 def test_two_sightings_make_the_invariant_ekf_consistent_at_60_m(sightings):
-    """The default 400-frame drive, landmarks to 60 m, seeds 0..9 (N = 10, bounds as above): started at
-    the Gauss-Newton point of its first two sightings, the invariant EKF's ANEES is inside (measured:
-    5.53). Started from one triangulation (``init_sightings = 1``, the default) it is outside (8.92):
-    the test can fail, on the fault it is about. Both with ``end_failed_tracks`` off: ending the
-    tracks whose one-triangulation start later fails the gates hides part of that fault (8.05, inside
-    by a hair; 5.26 from two sightings)."""
+    """The default 400-frame drive, landmarks to 60 m, seeds 0..24, the configuration that ships but
+    for ``init_sightings``: started at the Gauss-Newton point of its first two sightings, the invariant
+    EKF's mean ANEES is inside its bounds; started from one triangulation (the default) it is above
+    them: the test can fail, on the fault it is about."""
     cfg = config.resolve()
-    cfg = dataclasses.replace(cfg, noise=dataclasses.replace(cfg.noise, init_sightings=sightings),
-                              ekf=dataclasses.replace(cfg.ekf, end_failed_tracks=False))
-    mc = consistency.monte_carlo(cfg, MC_RUNS, jobs=2, variants=("invariant",))
-    lo, hi = mc["bounds"]
-    inside = lo <= mc["summary"]["invariant"]["anees_mean"] <= hi
-    assert inside == (sightings == 2), mc["summary"]
+    cfg = dataclasses.replace(cfg, noise=dataclasses.replace(cfg.noise, init_sightings=sightings))
+    s = consistency.monte_carlo(cfg, 25, jobs=2, variants=("invariant",))["summary"]["invariant"]
+    assert s["passed"] == (sightings == 2), s
 
 
 def test_monte_carlo_cli_rejects_a_bad_range(tmp_path, capsys):
@@ -226,8 +259,10 @@ def test_consistency_cli_checks_any_dataset(tmp_path, capsys):
     assert code == 1 and not summary["passed"] and "standard EKF vs iSAM2" in text
     assert main(["consistency", "synthetic-small", "--max-frames", "60", "--linearisation", "invariant",
                  "--out", str(tmp_path / "inv")]) == 0
-    assert summary["limits"]["covariance_ratio_min"] == consistency.COVARIANCE_RATIO_MIN
-    assert summary["covariance_ratio"] is not None
+    report, _, _ = consistency.check(datasets.load("synthetic-small").select(max_frames=60), config.resolve())
+    for key in ("d2_median", "d2_p95", "landmark_fraction", "traj_rmse_m", "covariance_ratio", "landmark_covariance_ratio"):
+        assert summary[key] == pytest.approx(getattr(report, key), rel=1e-9), key  # what the check computed here
+    assert summary["failures"] == report.failures
     for png in ("pose_d2.png", "covariance_ratio.png"):
         assert (out / png).is_file()
     assert "1/√2" in (out / "report.md").read_text() and "data:image/png;base64," in (out / "report.html").read_text()
