@@ -270,8 +270,6 @@ def test_modes(small_drive):
     slam = run(small_drive)
     assert ate(slam, small_drive) < 0.5 * ate(dead, small_drive)
     assert np.linalg.eigvalsh(slam.pose_cov).min() > 0 and np.linalg.eigvalsh(slam.landmark_cov).min() > 0
-    anis = slam.per_frame["nis"].sum() / slam.per_frame["nis_dof"].sum()
-    assert 0.8 < anis < 1.25  # consistent with the synthetic noise
     s = slam.stats
     assert all(isinstance(v, int) for v in s.values())
     assert s["observations"] == (s["observations_used"] + s["gated_disparity_depth"] + s["gated_chi2"] + s["gated_posterior"]
@@ -280,6 +278,38 @@ def test_modes(small_drive):
     assert len(slam.landmark_ids) == s["landmarks_initialised"]
     assert slam.pose_cov.shape == (small_drive.num_frames, 6, 6)
     assert all(len(v) == small_drive.num_frames for v in slam.per_frame.values())
+
+
+def anis(est) -> tuple[float, int]:
+    """The run's average NIS per degree of freedom and its degrees of freedom."""
+    dof = int(est.per_frame["nis_dof"].sum())
+    return float(est.per_frame["nis"].sum()) / dof, dof
+
+
+@pytest.mark.parametrize("linearisation", ["standard", "fej", "invariant"])
+def test_the_average_nis_is_chi_square_on_drives_matched_to_the_noise_model(linearisation):
+    """Bar-Shalom's NIS test. The innovations of a consistent filter are white with covariance S, so
+    the sum over a run of ``nu^T S^-1 nu`` is chi2 with the run's total dof n (~2,000 here), and the
+    ANIS lies within ``chi2_n^-1(0.005, 0.995) / n`` (about 1 +- 0.08; two-sided 99%, so seeds 0..2
+    give a false alarm at most 3% of the time). The drives are matched to the noise model (no bias)
+    with landmarks to 20 m, where triangulation is near-Gaussian; the shipped gates truncate chi2(4)
+    at its 0.999 quantile, which lowers the mean by under 0.5%, far inside the bounds. The same filter
+    with its noise model 2x too tight (process noise / 2, pixel sigma / sqrt 2) doubles the NIS
+    where no gate cuts it and must fall outside (measured ANIS 0.97-1.02; 1.72-1.81 too tight)."""
+    from vislam.bench import config, consistency, runner
+    from vislam.core import chi2
+
+    cfg = config.resolve(linearisation=linearisation)
+    noise = cfg.noise
+    tight = dataclasses.replace(cfg, noise=dataclasses.replace(
+        noise, process_noise=tuple(q / 2 for q in noise.process_noise), pixel_sigma=noise.pixel_sigma / np.sqrt(2)))
+    for seed in range(3):
+        drive = consistency.matched_drive(noise, seed, frames=120, landmark_range=20.0)
+        value, dof = anis(runner.run(drive, "ekf", cfg, progress=False).estimate)
+        lo, hi = chi2.quantile(0.005, dof) / dof, chi2.quantile(0.995, dof) / dof
+        assert lo <= value <= hi, (seed, value, (lo, hi))
+        value, dof = anis(runner.run(drive, "ekf", tight, progress=False).estimate)
+        assert value > chi2.quantile(0.995, dof) / dof, (seed, value)
 
 
 def test_slam_with_outliers_beats_dead_reckoning():

@@ -659,20 +659,65 @@ def test_init_sightings_places_a_landmark_held_beyond_the_lag():
     assert np.isclose(cam.world_to_camera(np.eye(4), est.landmarks[est.landmark_ids.tolist().index(9)])[2], 20.0, rtol=1e-3)
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_default_config_is_within_ten_percent_of_the_batch_optimum(seed):
+def _values_of(est) -> gtsam.Values:
+    """iSAM2's final estimate (smoothed poses, one point per landmark id) as GTSAM values."""
+    values = gtsam.Values()
+    for k, T in enumerate(est.smoothed_world_T_imu):
+        values.insert(factors.X(k), gtsam.Pose3(T))
+    for lid, m in zip(est.landmark_ids, est.landmarks):
+        values.insert(factors.L(int(lid)), np.asarray(m, dtype=float))
+    return values
+
+
+# A cost within the optimum's own uncertainty. Near the optimum x* of the whole drive's graph, the
+# cost at x is F(x) = F* + |x - x*|^2_H / 2 (H the information), and the optimum's own error has
+# E|e*|^2_H = n, the number of unknowns. An estimate x* + d then has E|e* + d|^2_H = n + 2 (F - F*):
+# its error in the metric of the optimum's covariance is within 10% of the optimum's (the accuracy a
+# bench user would lose by not running batch) when 2 (F - F*) <= (1.1^2 - 1) n = 0.21 n. Unlike the
+# ATE, this does not depend on how near the truth the seed's optimum happens to be (the ATE ratio of
+# these seeds ranges 0.98-1.33 at 2 (F - F*) / n <= 0.09).
+EXCESS_COST_MAX = 1.1**2 - 1.0
+OPTIMUM_SEEDS = range(5)
+
+
+@pytest.fixture(scope="module")
+def optima():
+    """Seeds 0..4 of the small drive: the drive, the full smoother's graph and its batch optimum (LM to convergence)."""
+    out = {}
+    for seed in OPTIMUM_SEEDS:
+        d = synthetic.generate(synthetic.preset("small", seed=seed))
+        full = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config(fixed_lag=0)), d)
+        full.result()
+        graph = full.graph()
+        out[seed] = d, graph, factors.solve_batch(graph, full.values(), "lm")
+    return out
+
+
+def _excess_cost(graph, optimum, est) -> float:
+    """``2 (F(est) - F*) / n``, n the unknowns of the optimum."""
+    n = sum(6 if gtsam.Symbol(key).chr() == ord("x") else 3 for key in optimum.keys())
+    return 2.0 * (graph.error(_values_of(est)) - graph.error(optimum)) / n
+
+
+@pytest.mark.parametrize("seed", OPTIMUM_SEEDS)
+def test_default_config_is_within_the_batch_optimums_uncertainty(optima, seed):
     """The default iSAM2 (relinearisation threshold 0.1, skip 10, two final forced updates, a lag of 100
-    frames, so the small drive's first 20 poses are marginalised) against LM run to convergence on the
-    whole drive's graph: the smoothed trajectory's ATE within 10% of the optimum's, the accuracy a bench
-    user would lose by not using batch (seeds 0-2 of the small drive)."""
-    d = synthetic.generate(synthetic.preset("small", seed=seed))
+    frames, so the small drive's first 20 poses are marginalised) against the batch optimum of the
+    whole drive's graph: ``2 (F - F*) <= 0.21 n`` (above)."""
+    d, graph, optimum = optima[seed]
     est = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config()), d).result()
     assert est.stats["marginalized_poses"] > 0
-    full = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config(fixed_lag=0)), d)
-    full.result()
-    batch = factors.solve_batch(full.graph(), full.values(), "lm")
-    optimum = np.array([batch.atPose3(factors.X(k)).matrix() for k in range(d.num_frames)])
-    assert _ate(est.smoothed_world_T_imu, d.gt_world_T_imu) <= 1.1 * _ate(optimum, d.gt_world_T_imu)
+    assert 0.0 <= _excess_cost(graph, optimum, est) <= EXCESS_COST_MAX
+
+
+def test_a_lag_too_short_for_the_drive_fails_the_optimum_check(optima):
+    """The test of the test: a lag of 10 frames marginalises landmarks still seen for many frames, at
+    stale linearisation points; its cost is far beyond the optimum's uncertainty (measured: 2 (F - F*) / n
+    of 10-49 on seeds 0-6)."""
+    d, graph, optimum = optima[0]
+    est = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config(fixed_lag=10, marginalize_every=5)),
+               d).result()
+    assert _excess_cost(graph, optimum, est) > EXCESS_COST_MAX
 
 
 def test_online_is_each_pose_right_after_its_frame_and_smoothed_is_the_end(tiny_drive):
