@@ -5,6 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -31,5 +33,17 @@ def test_readme_python_example_runs_as_written(tmp_path):
     assert len(blocks) == 1, "the README has one Python example"
     proc = run_outside_the_repository(blocks[0], tmp_path)
     assert proc.returncode == 0, proc.stderr
-    ate = float(proc.stdout.split()[-1])
-    assert 0.0 < ate < 1.0  # the EKF on the built-in synthetic drive: a few centimetres
+    printed = float(proc.stdout.split()[-1])
+    # The same EKF run here gives the same figure, and the example shows vision helping: below the
+    # 4-DoF ATE of dead reckoning on that drive.
+    import vislam
+
+    ds = vislam.load("synthetic")
+    ekf = vislam.EKF(ds.camera, ds.initial_world_T_imu, vislam.NoiseModel(), vislam.EKFConfig(mode="slam"))
+    dead = vislam.EKF(ds.camera, ds.initial_world_T_imu, vislam.NoiseModel(), vislam.EKFConfig(mode="deadreckon"))
+    for frame in vislam.frames(ds):
+        ekf.process(frame)
+        dead.process(frame)
+    ate = vislam.metrics.ate(ekf.result().world_T_imu, ds.gt_world_T_imu, "4dof")
+    assert printed == pytest.approx(ate, rel=1e-6)
+    assert ate < vislam.metrics.ate(dead.result().world_T_imu, ds.gt_world_T_imu, "4dof")

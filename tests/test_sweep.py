@@ -20,7 +20,11 @@ from vislam.bench import parallel, sweep
 from vislam.bench.cli import main
 from vislam.core.errors import ClusterError, ConfigError
 
-distributed = pytest.importorskip("distributed")
+try:
+    import distributed
+except ImportError:  # the dask extra is optional: only the tests that start a cluster need it
+    distributed = None
+needs_dask = pytest.mark.skipif(distributed is None, reason="the dask extra (distributed) is not installed")
 
 # Metrics that depend on the clock or the process, not on the data and config.
 TIMED = {"runtime_s", "frame_ms_median", "time_growth", "rss_mb_max"}
@@ -190,6 +194,7 @@ def test_one_sweep_at_a_time_in_a_folder_and_its_files_are_readable(tmp_path):
 
 
 @pytest.mark.slow
+@needs_dask
 def test_a_local_cluster_gives_the_metrics_of_a_run_here(tmp_path):
     spec = sweep.load_spec(write_spec(tmp_path))
     here = sweep.sweep(spec, tmp_path / "here", jobs=1, progress=False)
@@ -247,6 +252,7 @@ def test_a_torn_last_line_is_dropped_so_that_appends_start_a_line(tmp_path):
 
 
 @pytest.mark.slow
+@needs_dask
 def test_a_worker_killed_mid_sweep_still_leaves_complete_results(tmp_path):
     """SIGKILL of a worker while it runs a task: Dask reruns the task elsewhere; every task has its line."""
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
@@ -307,6 +313,7 @@ def test_a_failed_task_is_recorded_and_the_sweep_goes_on(tmp_path):
 
 
 @pytest.mark.slow
+@needs_dask
 def test_the_monte_carlo_on_a_cluster_equals_the_one_here(cluster):
     from vislam.bench import config, consistency
 
@@ -325,6 +332,7 @@ def test_without_dask_parallel_runs_say_what_to_install(monkeypatch):
         assert [r for _, r in pool.as_completed(abs, [-1, 2])] == [1, 2]
 
 
+@needs_dask
 def test_an_unreachable_scheduler_is_one_line_exit_2_before_anything_is_written(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(parallel, "CONNECT_TIMEOUT_S", 1)
     out = tmp_path / "out"
@@ -354,9 +362,10 @@ def test_a_missing_spec_is_a_config_error(tmp_path):
         sweep.load_spec(tmp_path / "missing.toml")
 
 
+@needs_dask
 def test_local_workers_keep_glibcs_malloc_defaults(monkeypatch):
     """Dask's nanny would give its workers MALLOC_TRIM_THRESHOLD_=65536 (the EKF 1.4x slower: page faults).
-    A nanny also sets it in its own process, so a cluster started earlier by this test session leaves it
+    A nanny also sets it in its own process, so a cluster started earlier in the same pytest run leaves it
     here: removed first, as in a fresh shell."""
     monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
     with parallel.Pool(jobs=2) as pool:

@@ -10,7 +10,7 @@ Measured against the KITTI poses (`tests/test_repeats.py`, pixel residuals of tr
 the true poses, MAD sigma; near points): tracks that cross no repeat fit to 0.63 px on 0020 and
 0.71 px on 0027. Tracks that cross one fit to 2.81 and 3.47 px as recorded; split at each repeat, their
 pieces fit to 0.59 and 0.58 px, like the others. Moving each later row back by the repeats it crossed
-(a track that lags, the repair of sessions 6–11) left 1.38 and 2.24 px.
+(the model of a track that lags, which this repair replaced) left 1.38 and 2.24 px.
 
 `Observations.repeated_frames` finds the repeats; `repair` drops each repeated row (the copy) and
 gives every piece of a track after a repeat a landmark id of its own, numbered from
