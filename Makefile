@@ -1,10 +1,11 @@
-# Two entry points for a fresh machine: `make bench` (the main job) and `make test`.
+# Entry points for a fresh machine: `make bench` (the main job), `make test` (the fast tier, run on every
+# change) and `make test-all` (every test, as CI runs it).
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: bench test install clean
+.PHONY: bench test test-all install clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -18,6 +19,9 @@ bench: $(STAMP)
 	$(BIN)/vislam bench --out results/bench
 
 test: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow"
+
+test-all: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 clean:

@@ -100,7 +100,7 @@ def track_fit_sigma(dataset, ids, tracks=400):
     return 1.4826 * float(np.median(np.abs(np.concatenate(residuals))))
 
 
-@pytest.mark.parametrize("stem, repeated", [("0020", 152), ("0027", 91)])
+@pytest.mark.parametrize("stem, repeated", [("0020", 152), pytest.param("0027", 91, marks=pytest.mark.slow)])
 def test_repaired_tracks_fit_the_kitti_poses_like_tracks_that_crossed_no_repeat(stem, repeated):
     path = real_file(f"{stem}.npz")
     real_file(f"{stem}_gt_poses.txt")
