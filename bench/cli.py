@@ -230,7 +230,8 @@ def cmd_run(args) -> int:
           f"(median {runner.frame_ms(result.frame_seconds)['median']:.2f} ms/frame), results in {args.out}")
     if dataset.gt_world_T_imu is not None:
         scores = metrics.truth_metrics(dataset, result.estimate)
-        print(f"against the {dataset.truth}: ATE {scores['ate_m']:.3f} m (4-DoF), {scores['ate_se3_m']:.3f} m (SE(3))"
+        print(f"against the {dataset.truth}: ATE {scores['ate_m']:.3f} m (4-DoF), {scores['ate_se3_m']:.3f} m (SE(3)), "
+              f"ARMSE {scores['armse_m']:.3f} m over {scores['armse_frames']} frames"
               + (f", mean pose NEES {scores['nees_mean']:.3g}" if "nees_mean" in scores else ""))
     return 0
 

@@ -87,7 +87,7 @@ def backend_metrics(dataset: Dataset, result: runner.RunResult) -> dict:
         "scaling": runner.scaling(result.frame_seconds, result.frame_rss_mb),
         "real_time_factor": dataset.duration / result.runtime_s if result.runtime_s > 0 else None,
         "peak_rss_mb": result.peak_rss_mb,
-        "ate_m": None, "ate_se3_m": None, "rpe_m": None,
+        "ate_m": None, "ate_se3_m": None, "armse_m": None, "armse_frames": None, "rpe_m": None,
         "landmarks": int(len(est.landmark_ids)),
         "frame_failures": result.frame_failures,
         "stats": est.stats,

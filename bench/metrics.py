@@ -1,5 +1,7 @@
 """Trajectory, map and consistency metrics.
 
+- ARMSE: the mean over frames of the per-frame RMS (over x, y, z) position error, unaligned
+  (Clement et al., CRV 2015), the metric of the upstream drives' published figures.
 - ATE: translation RMSE after aligning the estimate to the reference, by SE(3) (Umeyama 1991,
   no scale) or by position + yaw (4-DoF, the VIO convention: Zhang & Scaramuzza, IROS 2018).
 - RPE: consecutive pairs of reference poses one travelled-distance ``delta`` apart (as evo's
@@ -53,6 +55,14 @@ def ate(est: np.ndarray, ref: np.ndarray, alignment: str = "se3") -> float:
     """Translation RMSE (m) after alignment."""
     e = aligned(est, ref, alignment)[:, :3, 3] - ref[:, :3, 3]
     return float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
+
+
+def armse(est: np.ndarray, ref: np.ndarray) -> float:
+    """Translational ARMSE (m), the metric of Clement et al. (CRV 2015): the mean over frames of
+    ``sqrt(mean over x, y, z of e^2)``, ``e`` the position error without any alignment (estimate and
+    reference start at the same pose)."""
+    e = est[:, :3, 3] - ref[:, :3, 3]
+    return float(np.mean(np.sqrt(np.mean(e**2, axis=1))))
 
 
 def rotation_errors(R_est: np.ndarray, R_ref: np.ndarray) -> np.ndarray:
@@ -132,7 +142,7 @@ def ekf_vs_smoother(ekf, smoother) -> Differences:
 
 
 def truth_metrics(dataset, est) -> dict:
-    """ATE (4-DoF and SE(3)), RPE, and where the truth covers frame 0 (so that it shares the estimate's
+    """ATE (4-DoF and SE(3)), the paper's ARMSE (unaligned; over ``armse_frames`` frames), RPE, and where the truth covers frame 0 (so that it shares the estimate's
     world, the IMU at frame 0) the median rotation error, the mean pose NEES and the landmark error, of
     an `Estimate` against a `Dataset`'s ground truth, on the frames the truth covers. Truth starting
     later is compared with both sides anchored at its first frame."""
@@ -147,6 +157,7 @@ def truth_metrics(dataset, est) -> dict:
     out = {
         "ate_m": ate(poses, ref, "4dof"),
         "ate_se3_m": ate(poses, ref, "se3"),
+        "armse_m": armse(poses, ref), "armse_frames": int(len(at)),
         "rpe_m": rpe(poses, ref, rpe_delta(ref)),
     }
     if smoothed is not None:

@@ -28,6 +28,10 @@ def _repaired(d: dict) -> str:
     return f"{n}, repaired ({d['landmarks_split_off']:,} tracks split off)" if d.get("repeats_repaired") else f"{n}, as recorded"
 
 
+def _armse(m: dict) -> str:
+    return "—" if m.get("armse_m") is None else f"{_f(m['armse_m'])} ({m['armse_frames']})"
+
+
 def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:
     """(title, header, rows) of the report's tables."""
     overview, backends, comp, growth = [], [], [], []
@@ -36,7 +40,7 @@ def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:
                          _f(d["duration_s"]), d["ground_truth"] or "none", _f(d.get("feature_stride", 1)),
                          _repaired(d)])
         for b, m in d["backends"].items():
-            backends.append([name, b, _f(m["ate_m"]), _f(m["ate_se3_m"]), _f(m.get("ate_smoothed_m")), _f(m["rpe_m"]),
+            backends.append([name, b, _f(m["ate_m"]), _f(m["ate_se3_m"]), _f(m.get("ate_smoothed_m")), _armse(m), _f(m["rpe_m"]),
                              _f(m.get("nees_mean")), _f(m.get("nis_per_dof")), _f(m["runtime_s"]), _f(m["frame_ms"]["median"]), _f(m["frame_ms"]["p95"]),
                              _f(m["frame_ms"]["max"]), _f(m["real_time_factor"]), _f(m["peak_rss_mb"], 4),
                              _f(m["landmarks"])])
@@ -49,7 +53,8 @@ def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:
     tabs = [
         ("Datasets", ["dataset", "release", "frames", "landmarks", "observations", "duration [s]", "truth",
                       "feature stride", "repeated frames"], overview),
-        ("Backends", ["dataset", "backend", "ATE 4-DoF [m]", "ATE SE(3) [m]", "ATE smoothed [m]", "RPE [m]", "NEES",
+        ("Backends", ["dataset", "backend", "ATE 4-DoF [m]", "ATE SE(3) [m]", "ATE smoothed [m]", "ARMSE [m] (frames)",
+                      "RPE [m]", "NEES",
                       "NIS/dof", "runtime [s]",
                       "median [ms]", "p95 [ms]", "max [ms]", "real-time ×", "peak RSS [MB]", "landmarks"], backends),
         ("Scaling: first against last tenth of the drive", ["dataset", "backend", "ms/frame, first tenth",

@@ -12,15 +12,16 @@ from typing import Callable
 
 import numpy as np
 
-from vislam.core.datasets import course2019, course2021, course2025, kitti_vo, repeats, synthetic, truth as truth_files
+from vislam.core.datasets import course2019, course2021, course2025, kitti_vo, repeats, synthetic, truth as truth_files, utias
 from vislam.core.datasets.base import Dataset, DatasetError, Observations
-from vislam.core.datasets.sources import DictSource, NpzSource
+from vislam.core.datasets.sources import DictSource, MatSource, NpzSource
 
 # File layouts, by the release they come from. Each module has RELEASE, SIGNATURE (its required keys) and load(source).
 LAYOUTS = {
     "2019/2020": course2019,
     "2021-24": course2021,
     "2025": course2025,
+    "upstream": utias,
 }
 
 BUILTINS: dict[str, tuple[str, Callable[[], Dataset]]] = {
@@ -50,7 +51,7 @@ def detect_layout(keys: frozenset[str], name: str):
     raise DatasetError(f"{name}: not a known layout; closest is {closest.RELEASE}, which lacks key(s) {missing}")
 
 
-def open_source(path: Path) -> NpzSource | DictSource:
+def open_source(path: Path) -> NpzSource | DictSource | MatSource:
     """The arrays of a data file (a `.npz` is read lazily), or a `DatasetError` naming what is wrong."""
     if not path.is_file():
         raise DatasetError(f"no such file or built-in dataset: {path} (built-ins: {', '.join(BUILTINS)})")
@@ -58,7 +59,9 @@ def open_source(path: Path) -> NpzSource | DictSource:
         return NpzSource(path)
     if path.suffix == ".npy":
         return DictSource.from_npy(path)
-    raise DatasetError(f"{path.name}: unsupported file type '{path.suffix}' (expected .npz or .npy)")
+    if path.suffix == ".mat":
+        return MatSource(path)
+    raise DatasetError(f"{path.name}: unsupported file type '{path.suffix}' (expected .npz, .npy or .mat)")
 
 
 def check_layout(path: Path) -> str:
