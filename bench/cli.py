@@ -250,7 +250,8 @@ def cmd_bench(args) -> int:
     if args.out is None:
         harness.link_latest(out)
     print(report.console_table(summary))
-    print(f"report: {out / 'report.html'}")
+    print(f"report: {out / 'report.html'}\n")
+    print(report.scoreboard_text(summary))
     return 0
 
 

@@ -70,6 +70,7 @@ def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:
                f"{100 * c['outlier_fraction']:.2f}%; V " + " / ".join(f"{v:.2f}" for v in c.get("kernel_variance", {}).values())
                + f" → {c.get('robust_kernel') or 'as configured'}"]
               for name, d in summary["datasets"].items() if (c := d.get("calibration"))]
+    tabs.append(scoreboard(summary))
     if fitted:
         tabs.insert(1, ("Noise fitted from the data (vislam calibrate)",
                         ["dataset", "process noise [dp; dθ] (m²/s, rad²/s)", "pixel σ [px]",
@@ -169,9 +170,28 @@ def write(folder: Path, summary: dict, figures: dict[str, list[tuple[str, str]]]
     (folder / "report.html").write_text(_html(summary, figures, folder))
 
 
+def scoreboard(summary: dict) -> tuple[str, list[str], list[list[str]]]:
+    """One row per dataset: the ARMSE and the 4-DoF ATE of every backend of the bench, against the truth."""
+    labels = list(dict.fromkeys(b for d in summary["datasets"].values() for b in d["backends"]))
+    header = ["dataset", "truth"] + [f"{b} ARMSE / ATE [m]" for b in labels]
+    rows = []
+    for name, d in summary["datasets"].items():
+        cells = [f"{_f(m.get('armse_m'))} / {_f(m.get('ate_m'))}" if (m := d["backends"].get(b)) else "—" for b in labels]
+        rows.append([name, "yes" if d["ground_truth"] else "none"] + cells)
+    return "Scoreboard: ARMSE (unaligned, Clement et al. 2015) / ATE (4-DoF) against the truth", header, rows
+
+
 def console_table(summary: dict) -> str:
     _, header, rows = next(t for t in tables(summary) if t[0] == "Backends")
     keep = [header.index(h) for h in ("dataset", "backend", "ATE 4-DoF [m]", "runtime [s]", "median [ms]", "peak RSS [MB]")]
     widths = [max(len(header[i]), *(len(r[i]) for r in rows)) for i in keep]
     fmt = "  ".join(f"{{:{w}}}" for w in widths)
     return "\n".join([fmt.format(*(header[i] for i in keep))] + [fmt.format(*(r[i] for i in keep)) for r in rows])
+
+
+def scoreboard_text(summary: dict) -> str:
+    """The scoreboard as aligned text: its title, then a row per dataset."""
+    title, header, rows = scoreboard(summary)
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
+    fmt = "  ".join(f"{{:{w}}}" for w in widths)
+    return "\n".join([title, fmt.format(*header)] + [fmt.format(*r) for r in rows])

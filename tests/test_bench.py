@@ -99,3 +99,28 @@ def test_the_reports_outlier_note_says_whether_the_ekf_tests_its_posterior_resid
     ends = report.robust_note({**base, "ekf": {**base["ekf"], "posterior_gate": True, "end_failed_tracks": True}})
     assert "ends that landmark's track" in ends and "ends that landmark's track" not in on
     assert "pixel noise, and ends" in ends and "quantile, while iSAM2" in off
+
+
+def test_the_scoreboard_has_a_row_per_dataset_with_each_backends_armse_and_ate(tmp_path, capsys):
+    """Two datasets, one without truth: the scoreboard ends the console output and the report, with
+    the figures metrics.json holds."""
+    out = tmp_path / "two"
+    no_truth = tmp_path / "no_truth.npz"
+    assert main(["synth", str(no_truth), "--size", "small"]) == 0
+    import numpy as np_
+
+    with np_.load(no_truth) as z:
+        np_.savez(no_truth, **{k: z[k] for k in z.files if not k.startswith("gt_")})
+    capsys.readouterr()
+    assert main(["bench", "synthetic-small", str(no_truth), "--max-frames", "30", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    summary = json.loads((out / "metrics.json").read_text())
+    board = text.split("Scoreboard")[1].splitlines()[1:]
+    header, rows = board[0].split(), {line.split()[0]: line for line in board[1:] if line.strip()}
+    assert header[:2] == ["dataset", "truth"] and set(rows) == {"synthetic-small", "no_truth"}
+    m = summary["datasets"]["synthetic-small"]["backends"]
+    for backend in ("deadreckon", "ekf", "ekf_invariant", "isam2"):
+        assert f"{m[backend]['armse_m']:.3g} / {m[backend]['ate_m']:.3g}" in rows["synthetic-small"], backend
+        assert m[backend]["armse_frames"] == 30
+    assert rows["no_truth"].split()[1] == "none" and "—" in rows["no_truth"]
+    assert "Scoreboard" in (out / "report.md").read_text()
