@@ -107,10 +107,9 @@ def test_the_scoreboard_has_a_row_per_dataset_with_each_backends_armse_and_ate(t
     out = tmp_path / "two"
     no_truth = tmp_path / "no_truth.npz"
     assert main(["synth", str(no_truth), "--size", "small"]) == 0
-    import numpy as np_
-
-    with np_.load(no_truth) as z:
-        np_.savez(no_truth, **{k: z[k] for k in z.files if not k.startswith("gt_")})
+    with np.load(no_truth) as z:
+        arrays = {k: z[k] for k in z.files if not k.startswith("gt_")}
+    np.savez(no_truth, **arrays)
     capsys.readouterr()
     assert main(["bench", "synthetic-small", str(no_truth), "--max-frames", "30", "--out", str(out)]) == 0
     text = capsys.readouterr().out
