@@ -217,6 +217,18 @@ def test_a_blind_stretch_costs_at_most_dead_reckoning_over_it(fault, seed):
         assert err <= ref[label] + allowance, (fault, label, err, ref[label], allowance)
 
 
+def test_a_gap_integrated_as_one_frame_fails_the_blind_stretch_test():
+    """The test of the test: a backend that steps by the nominal frame interval instead of the
+    timestamps (the gapped drive's times made uniform) is metres off, far beyond the limit above
+    (measured on seeds 0-2: 2.5-6.9 m against limits of 0.15-0.68 m)."""
+    ds = time_gap(drive(0))
+    allowance = blind_stretch_error(ds, 60, 60)
+    ref = clean_ates(0)
+    nominal = replace(ds, timestamps=ds.timestamps[0] + 0.1 * np.arange(ds.num_frames))
+    for label, err in ates(nominal).items():
+        assert err > ref[label] + allowance, (label, err, ref[label], allowance)
+
+
 @pytest.mark.parametrize("seed", SEEDS)
 def test_very_long_tracks_are_no_worse_than_the_same_tracks_cut_short(seed):
     """A slow drive whose tracks span most of it: the same sightings cut into 20-frame tracks carry less
