@@ -9,8 +9,8 @@ it to the rows it touches. Pixel noise is ``R = pixel_var I``.
 
 from __future__ import annotations
 
-
 import numpy as np
+from scipy.linalg import solve_triangular
 
 
 def landmark_rows(slots: np.ndarray) -> np.ndarray:
@@ -34,17 +34,6 @@ def transform_pose(P: np.ndarray, A: np.ndarray) -> None:
     """``P <- F P F^T`` in place with ``F = diag(A, I)``: only the pose rows and columns change."""
     P[:6] = A @ P[:6]
     P[:, :6] = P[:, :6] @ A.T
-
-
-def solve_lower(L: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """``L^-1 B`` for lower-triangular ``L`` by halves (numpy has no triangular solve; the blocks below
-    the diagonal become one matrix product each, the small diagonal blocks use ``np.linalg.solve``)."""
-    m = len(L)
-    if m <= 32:
-        return np.linalg.solve(L, B)
-    h = m // 2
-    top = solve_lower(L[:h, :h], B[:h])
-    return np.concatenate([top, solve_lower(L[h:, h:], B[h:] - L[h:, :h] @ top)])
 
 
 def observation_covariances(P: np.ndarray, H_pose: np.ndarray, H_landmark: np.ndarray, rows: np.ndarray,
@@ -87,11 +76,11 @@ def joint_update(P: np.ndarray, H_pose: np.ndarray, H_landmark: np.ndarray, rows
     C = jacobian_product(P, Hp, Hl, rows)  # H P, (3n, D)
     S = jacobian_product(C.T, Hp, Hl, rows) + np.eye(len(C))
     L = np.linalg.cholesky(0.5 * (S + S.T))
-    Gw = solve_lower(L, np.column_stack([C, rw.ravel()]))
+    Gw = solve_triangular(L, np.column_stack([C, rw.ravel()]), lower=True, check_finite=False)
     G, w = Gw[:, :-1], Gw[:, -1]
     dx = G.T @ w
     if joseph:
-        K = solve_lower(L[::-1, ::-1].T, G[::-1])[::-1].T  # P H^T S^-1 = G^T L^-1 (L^T reversed is lower)
+        K = solve_triangular(L, G, lower=True, trans="T", check_finite=False).T  # P H^T S^-1 = G^T L^-1 = (L^-T G)^T
         Q = P - K @ C  # (I - K H) P
         P_new = Q - jacobian_product(Q.T, Hp, Hl, rows).T @ K.T + K @ K.T
     else:

@@ -103,13 +103,6 @@ def test_augment_is_the_linearised_joint_covariance():
     assert np.allclose(upd.augment(P, Hx, pixel_cov), expected, rtol=1e-12, atol=1e-12)
 
 
-def test_lower_triangular_solve():
-    rng = np.random.default_rng(5)
-    L = np.linalg.cholesky(random_covariance(rng, 150))
-    B = rng.normal(size=(150, 7))
-    assert np.allclose(L @ upd.solve_lower(L, B), B, atol=1e-12)
-
-
 def test_chi2_gate():
     assert EKFConfig(chi2_probability=0.95).chi2_gate == pytest.approx(9.487729036781154, rel=1e-12)
     assert EKFConfig(chi2_probability=None).chi2_gate == np.inf
