@@ -139,9 +139,9 @@ def clean_ates(seed) -> dict[str, float]:
 
 # Faults that add rows the gates must reject. What a gate lets through lies inside it, where it pulls
 # like an inlier: the fault may cost a backend at most the error it makes without those rows, so
-# ATE(fault) <= 2 ATE(the drive without them) (measured: at most 1.87x, the invariant EKF on seed 2
-# with 3% outliers; the landmark ids that reappear at most 1.15x). Without the gates the outliers
-# cost 2.4-1,400x: the test of the test below.
+# ATE(fault) <= 2 ATE(the drive without them) (measured on seeds 0-2: at most 1.86x, the invariant
+# EKF on seed 2 with 3% outliers; the landmark ids that reappear at most 1.07x). Without the gates
+# the outliers cost 9-640x on seed 0: the test of the test below.
 ADDED_ROWS_FACTOR = 2.0
 
 
