@@ -29,8 +29,8 @@ for the landmarks seen in the last frame, whose filtered and smoothed posteriors
 (the 3x3 blocks against the smoother's final marginals, `landmark_covariance_ratios`); there the
 median over those landmarks is checked, since the EKF linearises a far landmark's triangulation once
 where the smoother relinearises it, so that one landmark at 60 m may differ by more than a 2x
-overconfident map does on the whole (measured: 0.698 for one of 20 on seed 2 of the small drive,
-where the invariant EKF passes every other check).
+overconfident map does on the whole (measured: 0.698 for one of 20, the invariant EKF on seed 2 of
+the small drive).
 
 `monte_carlo` runs seeds of the synthetic generator and returns the ANEES over time of each EKF
 linearisation (`VARIANTS`) with the two-sided 95% chi-square bounds of one instant, and tests the
