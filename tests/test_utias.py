@@ -21,7 +21,7 @@ def upstream_arrays(ds, truth=True):
     cam = ds.camera
     world_T_imu = np.linalg.inv(ds.gt_world_T_imu[0]) @ ds.gt_world_T_imu  # relative to the first frame
     arrays = {
-        "y_k_j": np.transpose(dense(ds), (0, 2, 1)), "t": ds.timestamps[None, :],
+        "y_k_j": np.transpose(dense(ds), (0, 2, 1)), "t": ds.timestamps[None, :].copy(),
         "v_vk_vk_i": pad(ds.velocities[:, :3].T), "w_vk_vk_i": pad(ds.velocities[:, 3:].T),
         "fu": np.array([[cam.fsu]]), "fv": np.array([[cam.fsv]]), "cu": np.array([[cam.cu]]), "cv": np.array([[cam.cv]]),
         "b": np.array([[cam.baseline]]), "C_c_v": cam.cam_T_imu[:3, :3], "rho_v_c_v": cam.cam_T_imu[:3, 3:],
