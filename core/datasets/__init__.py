@@ -51,7 +51,7 @@ def detect_layout(keys: frozenset[str], name: str):
     raise DatasetError(f"{name}: not a known layout; closest is {closest.RELEASE}, which lacks key(s) {missing}")
 
 
-def open_source(path: Path) -> NpzSource | DictSource | MatSource:
+def open_source(path: Path) -> NpzSource | DictSource:
     """The arrays of a data file (a `.npz` is read lazily), or a `DatasetError` naming what is wrong."""
     if not path.is_file():
         raise DatasetError(f"no such file or built-in dataset: {path} (built-ins: {', '.join(BUILTINS)})")

@@ -67,25 +67,18 @@ class DictSource:
         pass
 
 
-class MatSource:
+class MatSource(DictSource):
     """Named arrays of a MATLAB v5 ``.mat`` file (scipy's ``loadmat``); ``features`` from ``y_k_j``
     (4, T, M), frames first, as the upstream layout stores it."""
 
     def __init__(self, path: Path):
         from scipy import io
 
-        self.path = path
         try:
             data = io.loadmat(path)
         except (io.matlab.MatReadError, OSError, ValueError, NotImplementedError, TypeError) as exc:
             raise DatasetError(f"{path.name}: not a readable MATLAB v5 file ({exc.__class__.__name__}: {exc})") from None
-        self._data = {k: v for k, v in data.items() if not k.startswith("__")}
-        self.keys = frozenset(self._data)
-
-    def get(self, key: str) -> np.ndarray:
-        if key not in self._data:
-            raise DatasetError(f"{self.path.name}: missing key '{key}'")
-        return np.asarray(self._data[key])
+        super().__init__(path, {k: v for k, v in data.items() if not k.startswith("__")})
 
     def features(self) -> tuple[tuple[int, int, int], Observations]:
         y = self.get("y_k_j")
@@ -93,6 +86,3 @@ class MatSource:
             raise DatasetError(f"'y_k_j' has shape {y.shape}, expected (4, T, M)")
         frame, lm = np.nonzero(np.any(y != -1, axis=0))
         return (4, y.shape[2], y.shape[1]), Observations.from_triplets(y.shape[1], frame, lm, y[:, frame, lm].T.astype(float))
-
-    def close(self) -> None:
-        pass
