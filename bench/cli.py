@@ -246,7 +246,7 @@ def cmd_bench(args) -> int:
     else:
         loaded = harness.default_datasets(selection(args))
     out = args.out or harness.default_out()
-    summary = harness.bench(loaded, run_config(args), out, args.jobs, args.calibrate, args.preset)
+    summary = harness.bench(loaded, run_config(args), out, args.jobs, args.calibrate, args.preset, args.argv)
     if args.out is None:
         harness.link_latest(out)
     print(report.console_table(summary))
@@ -341,6 +341,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
+        args.argv = list(sys.argv[1:] if argv is None else argv)  # for the provenance a bench records
     except SystemExit as exc:  # --help (0) or a flag error argparse has reported (2)
         return int(exc.code or 0)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="vislam: %(message)s")

@@ -23,7 +23,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from vislam.bench import config as config_mod  # noqa: E402
-from vislam.bench import calibrate, files, metrics, plots, report, runner  # noqa: E402
+from vislam.bench import calibrate, files, metrics, plots, provenance, report, runner  # noqa: E402
 from vislam.core import chi2, datasets  # noqa: E402
 from vislam.core.datasets import Dataset  # noqa: E402
 from vislam.core.errors import ConfigError  # noqa: E402
@@ -173,11 +173,12 @@ def default_datasets(selection: runner.Selection = runner.Selection()) -> list[D
 
 
 def bench(loaded: Sequence[Dataset], cfg: config_mod.RunConfig, out: Path, jobs: int = 1, calibrate_noise: bool = False,
-          preset: str = "default") -> dict:
+          preset: str = "default", argv: list[str] | None = None) -> dict:
     """Every run of `bench_runs` on each dataset, ``jobs`` processes at a time; writes ``metrics.json``, the
     figures, ``report.md``/``report.html`` and each run's files into ``out`` (staged: all or nothing) and
     returns the summary that ``metrics.json`` holds. ``calibrate_noise``: fit each dataset's ``[noise]``
-    from its own data first (as `vislam calibrate`); ``preset`` names the config's base in the report."""
+    from its own data first (as `vislam calibrate`); ``preset`` names the config's base in the report; ``argv``
+    is the command line after ``vislam`` (recorded with the version in ``"provenance"``)."""
     if jobs < 1:
         raise ConfigError(f"jobs must be >= 1, got {jobs}")
     names = [d.name for d in loaded]
@@ -191,7 +192,7 @@ def bench(loaded: Sequence[Dataset], cfg: config_mod.RunConfig, out: Path, jobs:
             configs[name] = calibrate.apply(cfg, fits[name])
             print(f"{name}: " + calibrate.describe(fits[name]).replace("\n", "\n  "))
     results = run_all(by_name, configs, jobs)
-    summary = {"datasets": {}, "preset": preset, "calibrated": bool(calibrate_noise),
+    summary = {"datasets": {}, "provenance": provenance.describe(argv), "preset": preset, "calibrated": bool(calibrate_noise),
                "config": config_mod.as_dict(cfg), "machine": {"cpus": os.cpu_count()}}
     figs = {}
     with files.StagedDir(out) as stage:

@@ -6,6 +6,8 @@ import base64
 import html
 from pathlib import Path
 
+from vislam.bench import provenance
+
 
 def _f(value, digits=3) -> str:
     if value is None:
@@ -123,8 +125,10 @@ def preamble(summary: dict) -> str:
     linearisation = summary.get("config", {}).get("ekf", {}).get("linearisation", "standard")
     noise = ("each dataset's noise fitted from its own data, in its noise.toml" if summary.get("calibrated")
              else "resolved values in config.toml")
-    return (f"Configuration preset '{summary.get('preset', 'default')}', EKF linearisation '{linearisation}' "
-            f"({noise}), {summary['machine']['cpus']} CPUs.")
+    made = summary.get("provenance", {})
+    command = f": {made['command']}" if made.get("command") else ""
+    return (f"Measured with {provenance.stamp(made)}{command}. Configuration preset '{summary.get('preset', 'default')}', "
+            f"EKF linearisation '{linearisation}' ({noise}), {summary['machine']['cpus']} CPUs.")
 
 
 def markdown(summary: dict, figures: dict[str, list[tuple[str, str]]]) -> str:

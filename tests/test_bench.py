@@ -123,3 +123,51 @@ def test_the_scoreboard_has_a_row_per_dataset_with_each_backends_armse_and_ate(t
         assert m[backend]["armse_frames"] == 30
     assert rows["no_truth"].split()[1] == "none" and "—" in rows["no_truth"]
     assert "Scoreboard" in (out / "report.md").read_text()
+
+
+def test_metrics_json_names_the_version_and_the_command_that_made_it(bench_dir):
+    import subprocess
+
+    made = json.loads((bench_dir / "metrics.json").read_text())["provenance"]
+    assert made["command"] == f"vislam bench synthetic-small --max-frames 80 --out {bench_dir} --jobs 2 --calibrate"
+    assert made["version"] == __import__("importlib.metadata").metadata.version("vislam")
+    head = subprocess.run(["git", "rev-parse", "--short=7", "HEAD"], capture_output=True, text=True)
+    if head.returncode == 0:  # a checkout: the commit, marked when tracked files differ from it
+        assert made["commit"].split("+")[0] == head.stdout.strip()
+    assert made["command"] in (bench_dir / "report.md").read_text()
+
+
+def _scoreboard_script():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "scripts" / "scoreboard.py"
+    spec = importlib.util.spec_from_file_location("scoreboard", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_scoreboard_script_writes_the_bench_figures_between_its_markers(bench_dir, tmp_path):
+    script = _scoreboard_script()
+    doc = tmp_path / "experiments.md"
+    doc.write_text("# Experiments\n\nbefore\n<!-- scoreboard:calibrated -->\nstale\n<!-- /scoreboard:calibrated -->\nafter\n")
+    assert script.main([str(bench_dir), "--doc", str(doc)]) == 0
+    text = doc.read_text()
+    assert "stale" not in text and text.startswith("# Experiments\n\nbefore\n") and text.endswith("after\n")
+    summary = json.loads((bench_dir / "metrics.json").read_text())
+    assert summary["provenance"]["command"] in text and summary["provenance"]["version"] in text
+    row = next(line for line in text.splitlines() if line.startswith("| synthetic-small |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    m = summary["datasets"]["synthetic-small"]["backends"]
+    assert cells[1] == "80" and cells[2] == cells[3] == "—"  # no published figures for this drive
+    assert cells[4:] == [f"{script._f(m[b]['armse_m'])} / {script._f(m[b]['ate_m'])}" for b in ("deadreckon", "ekf", "ekf_invariant", "isam2")]
+    assert script.main([str(bench_dir), "--doc", str(doc)]) == 0 and doc.read_text() == text  # regenerated, the same
+
+
+def test_the_scoreboard_script_refuses_a_document_without_its_markers(bench_dir, tmp_path, capsys):
+    doc = tmp_path / "experiments.md"
+    doc.write_text("# Experiments\n")
+    assert _scoreboard_script().main([str(bench_dir), "--doc", str(doc)]) == 2
+    assert "no '<!-- scoreboard:calibrated -->'" in capsys.readouterr().err and doc.read_text() == "# Experiments\n"
+

@@ -3,9 +3,9 @@ and each backend's ARMSE beside the paper's published figures.
 
 Runs ``vislam bench FILES --calibrate --jobs 2`` in a fresh process (every backend, each drive's noise
 fitted from its own data), then prints a row per drive: the paper's IMU-only and sliding-window filter
-ARMSE (where ``PAPER`` has the drive), dead reckoning on the raw velocities, and the bench's backends.
+ARMSE (where it published the drive), dead reckoning on the raw velocities, and the bench's backends.
 vislam's ARMSE is over every frame with truth; the paper's over frames 0..kEnd (the last 10 frames
-left out), so ours is the stricter. Target: under 60 s for the three drives of ``../shared/data/utias``.
+left out), so ours is the stricter. The paper's figures are `vislam.core.datasets.utias.PUBLISHED_ARMSE`. Target: under 60 s for the three drives of ``../shared/data/utias``.
 Run: ``python bench/scripts/bench_upstream.py ../shared/data/utias/*.mat``.
 """
 
@@ -18,15 +18,6 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-
-# Published in utiasSTARS/msckf-swf-comparison (KITTI Trials/SWF_*.mat): translational ARMSE (m) of the
-# IMU-only dead reckoning and of the monocular sliding-window filter (window 10), by drive.
-PAPER = {
-    "2011_09_26_drive_0001_sync_KLT": (0.689, 0.339),
-    "2011_09_26_drive_0036_sync_KLT": (0.527, 0.384),
-    "2011_09_26_drive_0095_sync_KLT": (1.050, 0.727),
-}
-
 
 def raw_dead_reckoning(path: str) -> float:
     """ARMSE of dead reckoning on the measured velocities, no bias removed."""
@@ -42,6 +33,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("files", nargs="+")
     args = parser.parse_args()
+    from vislam.core.datasets import utias
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "bench"
         t0 = time.perf_counter()
@@ -54,7 +46,8 @@ def main() -> int:
     print("| drive | frames | paper IMU only | paper SWF | dead reckoning (raw) | " + " | ".join(f"{b} (calibrated)" for b in labels) + " |")
     print("|---" * (5 + len(labels)) + "|")
     for path, (name, d) in zip(args.files, summary["datasets"].items()):
-        imu, swf = PAPER.get(name, (None, None))
+        published = utias.PUBLISHED_ARMSE.get(name, {})
+        imu, swf = published.get("imu_only"), published.get("swf")
         cells = [f"{d['backends'][b]['armse_m']:.3f}" for b in labels]
         paper = [f"{v:.3f}" if v is not None else "—" for v in (imu, swf)]
         print(f"| {name} | {d['frames']} | {' | '.join(paper)} | {raw_dead_reckoning(path):.3f} | {' | '.join(cells)} |")

@@ -18,6 +18,14 @@ from vislam.core.datasets.base import Dataset, DatasetError, build, camera_from_
 RELEASE = "upstream (CRV 2015)"
 SIGNATURE = frozenset({"y_k_j", "t", "v_vk_vk_i", "w_vk_vk_i", "fu", "fv", "cu", "cv", "b", "C_c_v", "rho_v_c_v"})
 TRUTH_KEYS = ("r_i_vk_i", "theta_vk_i")
+# The paper's published figures (utiasSTARS/msckf-swf-comparison, ``KITTI Trials/SWF_*.mat``), by drive:
+# translational ARMSE (m) over frames 0..kEnd (all but the last 10) of its IMU-only dead reckoning and of
+# its monocular sliding-window filter (window 10). Reference values for reports, never used to estimate.
+PUBLISHED_ARMSE = {
+    "2011_09_26_drive_0001_sync_KLT": {"frames": 98, "imu_only": 0.689, "swf": 0.339},
+    "2011_09_26_drive_0036_sync_KLT": {"frames": 240, "imu_only": 0.527, "swf": 0.384},
+    "2011_09_26_drive_0095_sync_KLT": {"frames": 140, "imu_only": 1.050, "swf": 0.727},
+}
 
 
 def _first_columns(source, key: str, T: int) -> np.ndarray:
