@@ -160,9 +160,11 @@ def test_the_scoreboard_script_writes_the_bench_figures_between_its_markers(benc
     row = next(line for line in text.splitlines() if line.startswith("| synthetic-small |"))
     cells = [c.strip() for c in row.strip("|").split("|")]
     m = summary["datasets"]["synthetic-small"]["backends"]
-    assert cells[1] == "80" and cells[2] == cells[3] == "—"  # no published figures for this drive
-    assert cells[4:] == [f"{script._f(m[b]['armse_m'])} / {script._f(m[b]['ate_m'])}" for b in ("deadreckon", "ekf", "ekf_invariant", "isam2")]
+    assert cells[1] == "80" and "paper SWF" not in text  # no published figures for this drive
+    assert cells[2:] == [f"{script._f(m[b]['armse_m'])} / {script._f(m[b]['ate_m'])}" for b in ("deadreckon", "ekf", "ekf_invariant", "isam2")]
     assert script.main([str(bench_dir), "--doc", str(doc)]) == 0 and doc.read_text() == text  # regenerated, the same
+    doc.write_text(text + "<!-- scoreboard:mine -->\n<!-- /scoreboard:mine -->\n")
+    assert script.main([f"mine={bench_dir}", "--doc", str(doc)]) == 0 and doc.read_text().count(row) == 2
 
 
 def test_the_scoreboard_script_refuses_a_document_without_its_markers(bench_dir, tmp_path, capsys):
