@@ -185,6 +185,7 @@ def bench(loaded: Sequence[Dataset], cfg: config_mod.RunConfig, out: Path, jobs:
     if not loaded or len(set(names)) != len(names):
         raise datasets.DatasetError(f"the bench needs datasets with distinct names, got {', '.join(names) or 'none'}")
     by_name = {d.name: d for d in loaded}
+    made = provenance.describe(argv)  # the code as it is when the runs start
     configs, fits = {name: cfg for name in by_name}, {}
     if calibrate_noise:
         for name, dataset in by_name.items():  # the noise of each dataset fitted from its own data
@@ -192,7 +193,7 @@ def bench(loaded: Sequence[Dataset], cfg: config_mod.RunConfig, out: Path, jobs:
             configs[name] = calibrate.apply(cfg, fits[name])
             print(f"{name}: " + calibrate.describe(fits[name]).replace("\n", "\n  "))
     results = run_all(by_name, configs, jobs)
-    summary = {"datasets": {}, "provenance": provenance.describe(argv), "preset": preset, "calibrated": bool(calibrate_noise),
+    summary = {"datasets": {}, "provenance": made, "preset": preset, "calibrated": bool(calibrate_noise),
                "config": config_mod.as_dict(cfg), "machine": {"cpus": os.cpu_count()}}
     figs = {}
     with files.StagedDir(out) as stage:
