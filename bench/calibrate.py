@@ -18,9 +18,12 @@ from vislam.smoothers.calibration import COMPONENTS, GAUSSIAN_TAIL, TAIL, Calibr
 
 
 def settings(cfg: RunConfig, window: int | None = None, velocity_bias: bool = True) -> CalibrationConfig:
-    """The fit's settings for a run of ``cfg``: the kernel choice looks inside its reprojection floor."""
+    """The fit's settings for a run of ``cfg``: the kernel choice looks inside its reprojection floor, at its
+    robust threshold (the windows' Huber too)."""
     floor = cfg.isam2.reprojection_floor_px if cfg.isam2.reprojection_probability is not None else math.inf
     changes = {"fit_velocity_bias": velocity_bias, "gate_px": floor}
+    if cfg.isam2.robust_k is not None:
+        changes["huber_k"] = cfg.isam2.robust_k
     if window is not None:
         changes["window"] = window
     try:

@@ -4,7 +4,8 @@ For each pair of consecutive frames, landmarks seen in both are triangulated in 
 relative pose ``cam_k_T_cam_{k+1}`` is fitted to their pixels in frame k (robust Gauss-Newton PnP). Mapped
 into the IMU frame with the extrinsic, ``imu_R = R_ic R_cam R_ic^T``, its rotation vector over
 ``tau_k`` is an angular rate to compare with ``w_k``. A wrong extrinsic rotation shows up as a low or
-negative correlation of the two yaw rates (03.npz: -0.88 without the 180-degree x flip, +0.88 with it).
+negative correlation of the two yaw rates (03.npz: -0.81 without the 180-degree x flip, +0.81 with it). With
+fewer than 3 frame pairs sharing ``MIN_POINTS`` landmarks (0020.npz has ~3 features a frame) nothing is judged.
 """
 
 from __future__ import annotations
@@ -29,10 +30,17 @@ class ExtrinsicCheck:
     rate_rms_difference: float  # rad/s, RMS of |w_stereo - w_gyro| over the frames used
 
     @property
+    def judged(self) -> bool:
+        return bool(np.isfinite(self.yaw_rate_correlation))
+
+    @property
     def looks_wrong(self) -> bool:
-        return not self.yaw_rate_correlation >= WARN_BELOW
+        return self.judged and not self.yaw_rate_correlation >= WARN_BELOW
 
     def summary(self) -> str:
+        if not self.judged:
+            return (f"not checked: {self.frames_used} consecutive frame pairs share {MIN_POINTS} landmarks or more "
+                    f"(at least 3 needed, with yaw rates that vary)")
         verdict = "WARNING: the extrinsic looks wrong" if self.looks_wrong else "extrinsic agrees with the gyro"
         return (f"stereo-vs-gyro yaw-rate correlation {self.yaw_rate_correlation:+.2f} over {self.frames_used} frame "
                 f"pairs, rate RMS difference {self.rate_rms_difference:.4f} rad/s: {verdict}")

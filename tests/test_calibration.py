@@ -1,6 +1,8 @@
 """`vislam calibrate`: leverages against a dense hat matrix, the robust scale, and recovery of the
 known noise of synthetic drives."""
 
+import dataclasses
+
 import gtsam
 import numpy as np
 import pytest
@@ -254,3 +256,12 @@ def test_the_real_preset_runs_its_kernel_with_that_kernels_settings():
 
     real = config.PRESETS["real"].isam2
     assert real == dataclasses.replace(config.ISAM2Config(), **bench_calibrate.KERNEL_SETTINGS[real.robust_kernel])
+
+
+def test_the_fit_judges_kernels_at_the_smoothers_robust_threshold():
+    from vislam.bench import calibrate as bench_calibrate, config
+
+    cfg = config.resolve()
+    assert bench_calibrate.settings(cfg).huber_k == cfg.isam2.robust_k
+    wider = dataclasses.replace(cfg, isam2=dataclasses.replace(cfg.isam2, robust_k=4.0))
+    assert bench_calibrate.settings(wider).huber_k == 4.0

@@ -120,6 +120,14 @@ def test_real_03_extrinsic_fix_sign():
     assert unfixed.yaw_rate_correlation < -0.5 and unfixed.looks_wrong
 
 
+def test_the_extrinsic_check_judges_nothing_without_frame_pairs_that_share_landmarks(small_drive):
+    sparse = small_drive.select(feature_stride=60)  # a landmark id in 60: a frame pair shares fewer than 8
+    check = check_extrinsic(sparse)
+    assert check.frames_used < 3 and not check.judged and not check.looks_wrong
+    assert check.summary().startswith("not checked:") and "WARNING" not in check.summary()
+    assert check_extrinsic(small_drive).judged
+
+
 def test_kitti00_vo_builtin():
     ds = datasets.load("kitti00-vo")
     assert ds.num_frames == 135 and ds.num_landmarks == 26136

@@ -1,8 +1,8 @@
 """2021-24 releases (03, 10): ``imu_T_cam`` maps the optical camera into an IMU frame that is rotated
 180 deg about x from the frame of the velocities, so the extrinsic used is ``diag(1,-1,-1,1) @ imu_T_cam``.
 
-Measured on 03.npz with the extrinsic self-check: stereo-vs-gyro yaw-rate correlation -0.88 as given,
-+0.88 after the flip (DESIGN.md).
+Measured on 03.npz with the extrinsic self-check: stereo-vs-gyro yaw-rate correlation -0.81 as given,
++0.81 after the flip.
 """
 
 from __future__ import annotations
