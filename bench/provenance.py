@@ -23,12 +23,13 @@ def _git(*args: str) -> str | None:
 
 
 def commit() -> str | None:
-    """The short commit of the source tree, ``+dirty`` when it has uncommitted changes to tracked files;
-    None outside a git checkout (an installed wheel)."""
+    """The short commit of the source tree, ``+dirty`` when its code (tracked Python files, pyproject.toml)
+    differs from it; None outside a git checkout (an installed wheel). Documents do not count: a bench
+    run while the docs are edited measures the commit's code."""
     sha = _git("rev-parse", "--short=7", "HEAD")
     if sha is None:
         return None
-    changes = _git("status", "--porcelain", "--untracked-files=no")
+    changes = _git("status", "--porcelain", "--untracked-files=no", "--", "*.py", "pyproject.toml")
     return sha + ("+dirty" if changes else "")
 
 
