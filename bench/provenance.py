@@ -23,13 +23,14 @@ def _git(*args: str) -> str | None:
 
 
 def commit() -> str | None:
-    """The short commit of the source tree, ``+dirty`` when its code (tracked Python files, pyproject.toml)
-    differs from it; None outside a git checkout (an installed wheel). Documents do not count: a bench
-    run while the docs are edited measures the commit's code."""
+    """The short commit of the source tree, ``+dirty`` when the code it runs (the tracked Python files
+    outside tests/ and bench/scripts/, pyproject.toml) differs from it; None outside a git checkout (an
+    installed wheel). Documents, tests and scripts do not count: they change no figure of a run."""
     sha = _git("rev-parse", "--short=7", "HEAD")
     if sha is None:
         return None
-    changes = _git("status", "--porcelain", "--untracked-files=no", "--", "*.py", "pyproject.toml")
+    changes = _git("status", "--porcelain", "--untracked-files=no", "--", "*.py", "pyproject.toml",
+                   ":(exclude)tests", ":(exclude)bench/scripts")
     return sha + ("+dirty" if changes else "")
 
 
