@@ -47,3 +47,40 @@ def test_readme_python_example_runs_as_written(tmp_path):
     ate = vislam.metrics.ate(ekf.result().world_T_imu, ds.gt_world_T_imu, "4dof")
     assert printed == pytest.approx(ate, rel=1e-6)
     assert ate < vislam.metrics.ate(dead.result().world_T_imu, ds.gt_world_T_imu, "4dof")
+
+
+def test_the_readme_is_short_and_its_links_and_the_docs_links_resolve():
+    readme = (ROOT / "README.md").read_text()
+    assert len(readme.splitlines()) <= 250
+    for doc in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
+        for target in re.findall(r"\]\(([^)#]+)(?:#[^)]*)?\)", doc.read_text()):
+            if not re.match(r"[a-z]+://", target):
+                assert (doc.parent / target).exists(), f"{doc.name} links to {target}, which does not exist"
+
+
+def test_every_scoreboard_block_of_the_experiments_holds_a_generated_table():
+    text = (ROOT / "docs" / "experiments.md").read_text()
+    blocks = re.findall(r"<!-- scoreboard:(\w+) -->\n(.*?)<!-- /scoreboard:\1 -->", text, flags=re.S)
+    assert {name for name, _ in blocks} >= {"default", "calibrated", "builtin"}
+    for name, body in blocks:
+        assert re.search(r"Measured with vislam \S+ \(\w{7}\)", body), f"{name}: no version and commit"
+        assert "\n    vislam bench " in body and "\n| dataset |" in body, f"{name}: no command or no table"
+
+
+def _tour() -> list[str]:
+    readme = (ROOT / "README.md").read_text()
+    section = readme.split("## A five-minute tour")[1].split("\n## ")[0]
+    block = re.search(r"```sh\n(.*?)```", section, flags=re.S).group(1)
+    return [line.split("#")[0].strip() for line in block.splitlines() if line.split("#")[0].strip()]
+
+
+@pytest.mark.slow
+def test_the_readmes_tour_runs_as_written(tmp_path):
+    """Each command of the tour, in order, in an empty folder: exit 0 (the consistency check's 1 would
+    be a failed check, which the tour says passes)."""
+    bin_dir = Path(sys.executable).parent
+    for command in _tour():
+        assert command.startswith("vislam "), command
+        argv = [str(bin_dir / "vislam"), *command.split()[1:]]
+        proc = subprocess.run(argv, cwd=tmp_path, capture_output=True, text=True, timeout=900)
+        assert proc.returncode == 0, f"{command}: exit {proc.returncode}\n{proc.stderr[-2000:]}"
