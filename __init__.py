@@ -22,10 +22,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from vislam.bench import metrics  # noqa: E402
 from vislam.core.datasets import Dataset, DatasetError, load  # noqa: E402
-from vislam.core.estimation import Estimate, NoiseModel, frames  # noqa: E402
+from vislam.core.estimation import Estimate, Estimator, NoiseModel, frames  # noqa: E402
 from vislam.filters.ekf import EKF, EKFConfig  # noqa: E402
 from vislam.smoothers.config import ISAM2Config  # noqa: E402
 from vislam.smoothers.isam2 import ISAM2Smoother  # noqa: E402
 
-__all__ = ["load", "Dataset", "DatasetError", "frames", "NoiseModel", "Estimate", "EKF", "EKFConfig",
+__all__ = ["load", "Dataset", "DatasetError", "frames", "NoiseModel", "Estimate", "Estimator", "EKF", "EKFConfig",
            "ISAM2Smoother", "ISAM2Config", "metrics"]

@@ -1,14 +1,14 @@
 """What every estimator shares: the frame stream it consumes, the noise models and gates, and its output.
 
-Estimators are fed one `Frame` at a time (`Estimator.process`) so that the bench runner can time
-each frame; they know nothing about files, plotting or timing.
+Estimators (`Estimator`) are fed one `Frame` at a time so that the bench runner can time each frame;
+they know nothing about files, plotting or timing.
 """
 
 from __future__ import annotations
 
 import numbers
 from dataclasses import dataclass, field
-from typing import Iterator, Protocol
+from typing import Iterator, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -222,7 +222,14 @@ class Estimate:
     per_frame: dict = field(default_factory=dict)  # arrays of length T, e.g. NIS per frame
 
 
+@runtime_checkable
 class Estimator(Protocol):
+    """What vislam runs, its own backends and a user's: built as ``Class(camera, world_T_imu0, noise)``
+    (the dataset's `StereoCamera`, its first pose (4, 4) and the `NoiseModel`), fed ``process(frame)``
+    for every `Frame` in order, then asked once for ``result()``: an `Estimate` with a pose per frame
+    (pose and landmark covariances where it has them). `vislam.EKF` and `vislam.ISAM2Smoother` follow
+    it; ``--estimator MODULE:CLASS`` runs a user's class (`vislam.bench.plugin`)."""
+
     def process(self, frame: Frame) -> None: ...
 
     def result(self) -> Estimate: ...
