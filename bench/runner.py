@@ -1,6 +1,7 @@
 """Runs one backend over a dataset: builds the estimator, times every frame, writes its files.
 
-Backends are chosen from `BACKENDS` (name -> factory); estimators never see files or clocks.
+Backends are chosen from `BACKENDS` (name -> factory), or ``"plugin"``: a user's `vislam.Estimator`
+(`vislam.bench.plugin`); estimators never see files or clocks.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from vislam.bench import files
+from vislam.bench import files, plugin
 from vislam.bench.config import RunConfig, as_dict, to_toml
 from vislam.core import datasets
 from vislam.core.datasets import Dataset
@@ -47,6 +48,9 @@ class RunResult:
     frame_failures: int = 0
     label: str = ""  # names the run's files; the backend unless a bench runs one backend twice
     frame_rss_mb: np.ndarray | None = None  # resident set size after each frame
+    # a plugin that raised in process(): {"frame": k, "error": "ValueError: boom"}; the estimate and the
+    # per-frame arrays then hold frames 0..k-1
+    failed: dict | None = None
 
 
 @dataclass(frozen=True)
@@ -80,37 +84,69 @@ def peak_rss_mb() -> float:
 
 
 def run(dataset: Dataset, backend: str, config: RunConfig, progress: bool | None = None,
-        marginal_ids: np.ndarray | None = None, label: str | None = None) -> RunResult:
+        marginal_ids: np.ndarray | None = None, label: str | None = None, estimator=None) -> RunResult:
     """Feed every frame to a fresh estimator, timing each ``process`` call with ``perf_counter``.
-    ``label`` names the run's files (default: the backend)."""
-    estimator = BACKENDS[backend](dataset, config)
+    ``label`` names the run's files (default: the backend, or the plugin's class name). Backend
+    ``"plugin"`` runs ``estimator`` (a `vislam.Estimator` class or its ``MODULE:CLASS`` spec), built
+    with the dataset's camera and first pose and ``config.noise``; an exception it raises at frame k
+    stops the run, which comes back ``failed`` with the k poses of its ``result()``
+    (`plugin.EstimatorFailed` when it has none to give)."""
+    if backend == "plugin":
+        cls = plugin.load(estimator) if isinstance(estimator, str) else plugin.check(estimator)
+        label = label or plugin.label(cls)
+        instance = plugin.build(cls, dataset.camera, dataset.initial_world_T_imu, config.noise)
+    else:
+        label = label or backend
+        instance = BACKENDS[backend](dataset, config)
     show = sys.stderr.isatty() if progress is None else progress
     seconds = np.zeros(dataset.num_frames)
     rss = np.zeros(dataset.num_frames)
-    failures = 0
+    failures, failed = 0, None
     start = time.perf_counter()
-    stream = tqdm(frames(dataset), total=dataset.num_frames, desc=f"{dataset.name} {backend}", unit="frame",
-                  disable=not show, leave=False)
-    for frame in stream:
-        t0 = time.perf_counter()
-        try:
-            estimator.process(frame)
-        except (np.linalg.LinAlgError, FloatingPointError, RuntimeError) as exc:
-            # The estimators handle their own numerical failures; this is the last line of defence.
-            failures += 1
-            log.warning("%s %s: frame %d failed (%s); continuing", dataset.name, backend, frame.k, exc)
-        seconds[frame.k] = time.perf_counter() - t0
-        rss[frame.k] = rss_mb()
+    with tqdm(frames(dataset), total=dataset.num_frames, desc=f"{dataset.name} {label}", unit="frame",
+              disable=not show, leave=False) as stream:
+        for frame in stream:
+            t0 = time.perf_counter()
+            try:
+                instance.process(frame)
+            except Exception as exc:
+                if backend == "plugin":  # a user's estimator: its failure is not ours to hide
+                    failed = {"frame": frame.k, "error": plugin.describe(exc)}
+                    break
+                if not isinstance(exc, (np.linalg.LinAlgError, FloatingPointError, RuntimeError)):
+                    raise
+                # vislam's estimators handle their own numerical failures; this is the last line of defence.
+                failures += 1
+                log.warning("%s %s: frame %d failed (%s); continuing", dataset.name, label, frame.k, exc)
+            seconds[frame.k] = time.perf_counter() - t0
+            rss[frame.k] = rss_mb()
+    if failed is not None:
+        return _failed_run(instance, failed, label, seconds, rss, time.perf_counter() - start)
     if backend in ("isam2", "batch") and marginal_ids is not None:
-        estimate = estimator.result(marginal_ids=marginal_ids)
+        estimate = instance.result(marginal_ids=marginal_ids)
+    elif backend == "plugin":
+        estimate = plugin.checked_result(instance, dataset.num_frames, label)
     else:
-        estimate = estimator.result()
+        estimate = instance.result()
     runtime = time.perf_counter() - start
     if len(estimate.world_T_imu) != dataset.num_frames:  # a failed frame left no pose: the outputs would not line up
         raise RuntimeError(f"{dataset.name} {backend}: {failures} frame(s) failed and {len(estimate.world_T_imu)} poses "
                            f"came back for {dataset.num_frames} frames")
-    warn_if_gated(dataset.name, backend, estimate.stats)
-    return RunResult(backend, estimate, seconds, runtime, peak_rss_mb(), failures, label=label or backend, frame_rss_mb=rss)
+    warn_if_gated(dataset.name, label, estimate.stats)
+    return RunResult(backend, estimate, seconds, runtime, peak_rss_mb(), failures, label=label, frame_rss_mb=rss)
+
+
+def _failed_run(instance, failed: dict, label: str, seconds: np.ndarray, rss: np.ndarray, runtime: float) -> RunResult:
+    """The run of a plugin that raised at frame ``k = failed["frame"]``: what its ``result()`` gives for
+    frames 0..k-1, or `plugin.EstimatorFailed` when it gives nothing usable."""
+    k = failed["frame"]
+    try:
+        estimate = plugin.checked_result(instance, k, label) if k else None
+    except (plugin.EstimatorError, plugin.EstimatorFailed):
+        estimate = None
+    if estimate is None:
+        raise plugin.EstimatorFailed(label, k, failed["error"])
+    return RunResult("plugin", estimate, seconds[:k], runtime, peak_rss_mb(), label=label, frame_rss_mb=rss[:k], failed=failed)
 
 
 GATED_WARNING = 0.2  # fraction of observations rejected by an outlier gate that suggests a wrong noise model
@@ -153,33 +189,40 @@ def frame_ms(seconds: np.ndarray) -> dict:
 
 
 def run_summary(dataset: Dataset, result: RunResult, config: RunConfig) -> dict:
+    """The run record, ``<label>_run.json``; a failed plugin's has ``"failed"`` and its times of the frames it processed."""
     est = result.estimate
-    return {
+    out = {
         "dataset": dataset.statistics(),
         "backend": result.backend,
+        "label": result.label,
         "mode": config.ekf.mode if result.backend == "ekf" else result.backend,
         "runtime_s": result.runtime_s,
         "frame_ms": frame_ms(result.frame_seconds),
         "scaling": scaling(result.frame_seconds, result.frame_rss_mb),
-        "real_time_factor": dataset.duration / result.runtime_s if result.runtime_s > 0 else None,
+        "real_time_factor": dataset.duration / result.runtime_s if result.runtime_s > 0 and not result.failed else None,
         "peak_rss_mb": result.peak_rss_mb,
         "frame_failures": result.frame_failures,
         "landmarks": int(len(est.landmark_ids)),
         "stats": est.stats,
         "config": as_dict(config),
     }
+    if result.failed:
+        out["failed"] = result.failed
+    return out
 
 
 def write_files(folder: Path, dataset: Dataset, result: RunResult, config: RunConfig) -> None:
-    """``<backend>_trajectory.tum``, ``<backend>_landmarks.csv``, ``<backend>_run.json`` (+ covariances) in ``folder``."""
+    """``<label>_trajectory.tum``, ``<label>_landmarks.csv``, ``<label>_run.json`` (+ covariances) in ``folder``;
+    of a failed run, the frames it processed."""
     name, est = result.label or result.backend, result.estimate
+    stamps = dataset.timestamps[: len(est.world_T_imu)]
     folder.mkdir(parents=True, exist_ok=True)
-    files.write_tum(folder / f"{name}_trajectory.tum", dataset.timestamps, est.world_T_imu)
+    files.write_tum(folder / f"{name}_trajectory.tum", stamps, est.world_T_imu)
     if est.smoothed_world_T_imu is not None:
-        files.write_tum(folder / f"{name}_smoothed_trajectory.tum", dataset.timestamps, est.smoothed_world_T_imu)
+        files.write_tum(folder / f"{name}_smoothed_trajectory.tum", stamps, est.smoothed_world_T_imu)
     files.write_landmarks(folder / f"{name}_landmarks.csv", est.landmark_ids, est.landmarks, est.landmark_cov)
     if est.pose_cov is not None:
-        np.savez_compressed(folder / f"{name}_pose_cov.npz", timestamps=dataset.timestamps, pose_cov=est.pose_cov,
+        np.savez_compressed(folder / f"{name}_pose_cov.npz", timestamps=stamps, pose_cov=est.pose_cov,
                             **{k: np.asarray(v) for k, v in est.per_frame.items()})
     files.write_json(folder / f"{name}_run.json", run_summary(dataset, result, config))
 
