@@ -1,7 +1,9 @@
 """Consistency of the EKF with the smoother, and Monte Carlo NEES against ground truth.
 
-`compare` checks one run of the EKF against the smoother's online estimate on the same data; each
-limit below is derived, and a check that cannot run (no covariances, no marginals) is a failure.
+`compare` checks one run of the EKF (or of a user's `vislam.Estimator`: "the EKF" below is whichever
+estimate is checked) against the smoother's online estimate on the same data; each limit below is
+derived and is the default of `Limits`, and a check that cannot run (no covariances, no marginals)
+is a failure.
 
 The d2 limits. Two estimates from the same data are not independent: with an efficient smoother
 and a consistent EKF, ``e = x_ekf - x_sm`` has covariance ``P_ekf - P_sm`` (Hausman 1978), so
@@ -33,8 +35,8 @@ overconfident map does on the whole (measured: 0.698 for one of 20, the invarian
 the small drive).
 
 `monte_carlo` runs seeds of the synthetic generator and returns the ANEES over time of each EKF
-linearisation (`VARIANTS`) with the two-sided 95% chi-square bounds of one instant, and tests the
-mean over time of the ANEES (`time_mean_bounds`).
+linearisation (`VARIANTS`), or of a user's estimator, with the two-sided 95% chi-square bounds of one
+instant, and tests the mean over time of the ANEES (`time_mean_bounds`).
 """
 
 from __future__ import annotations
@@ -59,17 +61,29 @@ FINAL_LANDMARKS = 20  # landmarks of the last frame whose smoother marginals the
 VARIANTS = ("standard", "fej", "invariant")  # the EKF linearisations of the Monte Carlo (EKFConfig.linearisation)
 
 
+@dataclass(frozen=True)
+class Limits:
+    """The limits of `compare`; the defaults are those derived in the module docstring."""
+
+    d2_median_max: float = D2_MEDIAN_MAX
+    d2_p95_max: float = D2_P95_MAX
+    landmark_alpha: float = LANDMARK_ALPHA  # the binomial quantile of `landmark_fraction_min`
+    traj_sigma_max: float = TRAJ_SIGMA_MAX
+    covariance_ratio_min: float = COVARIANCE_RATIO_MIN
+
+
 @dataclass
 class ConsistencyReport:
-    d2_median: float
+    d2_median: float  # NaN (as the d2 figures) without pose covariances
     d2_p95: float
-    landmark_fraction: float
+    landmark_fraction: float  # NaN without landmark covariances
     traj_rmse_m: float
     position_sigma_m: float  # the EKF's RMS position sigma, sqrt(mean_k tr P_pp,k)
     travelled_m: float
     landmarks_compared: int = 0
     covariance_ratio: float | None = None  # the smallest eigenvalue of (P_ekf, P_sm) over the sampled frames
     landmark_covariance_ratio: float | None = None  # the median over the last frame's landmarks of the same
+    limits: Limits = Limits()
     failures: list[str] = field(default_factory=list)
 
     @property
@@ -84,14 +98,16 @@ class ConsistencyReport:
         return head if self.passed else head + "\n  " + "\n  ".join(self.failures)
 
 
-def landmark_fraction_min(n: int) -> float:
+def landmark_fraction_min(n: int, alpha: float = LANDMARK_ALPHA) -> float:
     """The least fraction of ``n`` common landmarks with ``d2 <= 9`` that a consistent EKF shows: the
-    ``LANDMARK_ALPHA`` quantile of Binomial(n, F_chi2(3)(9)) over n (module docstring)."""
-    return float(stats.binom.ppf(LANDMARK_ALPHA, n, chi2.cdf(LANDMARK_D2, 3)) / n) if n else 1.0
+    ``alpha`` quantile of Binomial(n, F_chi2(3)(9)) over n (module docstring)."""
+    return float(stats.binom.ppf(alpha, n, chi2.cdf(LANDMARK_D2, 3)) / n) if n else 1.0
 
 
 def position_sigma(ekf: Estimate) -> float:
-    """The EKF's RMS position sigma over the run, ``sqrt(mean_k tr P_pp,k)`` (m)."""
+    """The EKF's RMS position sigma over the run, ``sqrt(mean_k tr P_pp,k)`` (m); NaN without pose covariances."""
+    if ekf.pose_cov is None:
+        return float("nan")
     return float(np.sqrt(np.mean(np.trace(ekf.pose_cov[:, :3, :3], axis1=1, axis2=2))))
 
 
@@ -131,15 +147,19 @@ def covariance_ratios(ekf: Estimate, smoother: Estimate) -> tuple[np.ndarray, np
     return frames, generalised_eigenvalues(ekf.pose_cov[frames], smoother.pose_cov[frames])
 
 
-def compare(ekf: Estimate, smoother: Estimate) -> ConsistencyReport:
-    """EKF (with covariances) against the smoother's online estimate: every check of the module docstring."""
+def compare(ekf: Estimate, smoother: Estimate, limits: Limits = Limits()) -> ConsistencyReport:
+    """The EKF (or any estimate) against the smoother's online estimate: every check of the module
+    docstring, at ``limits``. A check the estimate cannot feed (no pose or landmark covariances) fails
+    and says that it did not run."""
     diff = metrics.ekf_vs_smoother(ekf, smoother)
     d2, lm_d2, common = diff.pose_d2, diff.landmark_d2, diff.landmark_ids
     report = ConsistencyReport(
         d2_median=float(np.median(d2)), d2_p95=float(np.percentile(d2, 95)),
-        landmark_fraction=float(np.mean(lm_d2 <= LANDMARK_D2)) if common.size else 0.0,
+        landmark_fraction=(float("nan") if ekf.landmark_cov is None else float(np.mean(lm_d2 <= LANDMARK_D2))
+                           if common.size else 0.0),
         traj_rmse_m=float(np.sqrt(np.mean(diff.position**2))), position_sigma_m=position_sigma(ekf),
         travelled_m=float(metrics.travelled(smoother.world_T_imu)[-1]), landmarks_compared=int(common.size),
+        limits=limits,
     )
     frames, ratios = covariance_ratios(ekf, smoother)
     if frames.size:
@@ -147,41 +167,52 @@ def compare(ekf: Estimate, smoother: Estimate) -> ConsistencyReport:
     lm_ids, lm_ratios = landmark_covariance_ratios(ekf, smoother)
     if lm_ids.size:
         report.landmark_covariance_ratio = float(np.median(lm_ratios[:, 0]))
-    worst = int(np.argmax(d2))
     fail = report.failures.append
-    if report.d2_median > D2_MEDIAN_MAX:
-        fail(f"pose d2 median {report.d2_median:.3g} > {D2_MEDIAN_MAX}: the EKF's poses drifted from "
-             f"the smoother relative to its own covariance (worst frame {worst}, d2 {d2[worst]:.3g})")
-    if report.d2_p95 > D2_P95_MAX:
-        fail(f"pose d2 95th percentile {report.d2_p95:.3g} > {D2_P95_MAX}: the EKF is overconfident "
-             f"or off on some frames (worst frame {worst}, d2 {d2[worst]:.3g})")
+    no_pose_cov = "the estimate has no pose covariances (Estimate.pose_cov)"
+    no_landmark_cov = "the estimate has no landmark covariances (Estimate.landmark_cov)"
+    lm_min = landmark_fraction_min(common.size, limits.landmark_alpha)
+    ratio_min = limits.covariance_ratio_min
+    if ekf.pose_cov is None:
+        fail(f"the pose d2 checks did not run: {no_pose_cov}")
+    else:
+        worst = int(np.argmax(d2))
+        if not report.d2_median <= limits.d2_median_max:
+            fail(f"pose d2 median {report.d2_median:.3g} > {limits.d2_median_max}: the EKF's poses drifted from "
+                 f"the smoother relative to its own covariance (worst frame {worst}, d2 {d2[worst]:.3g})")
+        if not report.d2_p95 <= limits.d2_p95_max:
+            fail(f"pose d2 95th percentile {report.d2_p95:.3g} > {limits.d2_p95_max}: the EKF is overconfident "
+                 f"or off on some frames (worst frame {worst}, d2 {d2[worst]:.3g})")
     if not common.size:
         fail("no landmark in common between the EKF and the smoother: the map check did not run")
-    elif report.landmark_fraction < landmark_fraction_min(common.size):
+    elif ekf.landmark_cov is None:
+        fail(f"the map check did not run: {no_landmark_cov}")
+    elif report.landmark_fraction < lm_min:
         bad = common[np.argsort(lm_d2)[-3:]]
         fail(f"only {100 * report.landmark_fraction:.1f}% of {common.size} common landmarks have d2 <= 9 "
-             f"(< {100 * landmark_fraction_min(common.size):.1f}%): the EKF's map drifted (worst ids {bad.tolist()})")
+             f"(< {100 * lm_min:.1f}%): the EKF's map drifted (worst ids {bad.tolist()})")
     if not frames.size:
-        fail("the pose covariance check did not run: the smoother has no online pose covariances "
-             "(ISAM2Config.online_covariance_every)")
-    elif report.covariance_ratio < COVARIANCE_RATIO_MIN:
+        fail("the pose covariance check did not run: " + (no_pose_cov if ekf.pose_cov is None else
+             "the smoother has no online pose covariances (ISAM2Config.online_covariance_every)"))
+    elif report.covariance_ratio < ratio_min:
         worst_k = int(frames[np.argmin(ratios[:, 0])])
-        low = int(np.count_nonzero(ratios[:, 0] < COVARIANCE_RATIO_MIN))
-        fail(f"the EKF's pose covariance is below the smoother's by more than sqrt(2) in some direction at {low} of "
-             f"{frames.size} sampled frames (smallest generalised eigenvalue {report.covariance_ratio:.3g} < "
-             f"{COVARIANCE_RATIO_MIN:.3g} at frame {worst_k}): overconfident")
+        low = int(np.count_nonzero(ratios[:, 0] < ratio_min))
+        fail(f"the EKF's pose covariance is below the smoother's by more than {1 / ratio_min:.3g} in some "
+             f"direction at {low} of {frames.size} sampled frames (smallest generalised eigenvalue "
+             f"{report.covariance_ratio:.3g} < {ratio_min:.3g} at frame {worst_k}): overconfident")
     if not lm_ids.size:
-        fail("the landmark covariance check did not run: no landmark of the last frame has a covariance in both "
-             "(smoother marginals or EKF covariances missing)")
-    elif report.landmark_covariance_ratio < COVARIANCE_RATIO_MIN:
+        fail("the landmark covariance check did not run: " + (no_landmark_cov if ekf.landmark_cov is None else
+             "no landmark of the last frame has a covariance in both (smoother marginals missing)"))
+    elif report.landmark_covariance_ratio < ratio_min:
         worst_id = int(lm_ids[np.argmin(lm_ratios[:, 0])])
-        low = int(np.count_nonzero(lm_ratios[:, 0] < COVARIANCE_RATIO_MIN))
-        fail(f"the EKF's landmark covariances are below the smoother's by more than sqrt(2) in some direction "
-             f"(median smallest generalised eigenvalue {report.landmark_covariance_ratio:.3g} < {COVARIANCE_RATIO_MIN:.3g} "
-             f"over {lm_ids.size} landmarks of the last frame, {low} below; worst id {worst_id})")
-    if not report.traj_rmse_m <= TRAJ_SIGMA_MAX * report.position_sigma_m:
+        low = int(np.count_nonzero(lm_ratios[:, 0] < ratio_min))
+        fail(f"the EKF's landmark covariances are below the smoother's by more than {1 / ratio_min:.3g} "
+             f"in some direction (median smallest generalised eigenvalue {report.landmark_covariance_ratio:.3g} < "
+             f"{ratio_min:.3g} over {lm_ids.size} landmarks of the last frame, {low} below; worst id {worst_id})")
+    if ekf.pose_cov is None:
+        fail(f"the trajectory check did not run: {no_pose_cov} to scale the difference by")
+    elif not report.traj_rmse_m <= limits.traj_sigma_max * report.position_sigma_m:
         fail(f"trajectory difference RMSE {report.traj_rmse_m:.3g} m is {report.traj_rmse_m / report.position_sigma_m:.3g} "
-             f"times the EKF's RMS position sigma {report.position_sigma_m:.3g} m (> {TRAJ_SIGMA_MAX:.2f})")
+             f"times the EKF's RMS position sigma {report.position_sigma_m:.3g} m (> {limits.traj_sigma_max:.2f})")
     return report
 
 
@@ -200,15 +231,30 @@ def matched_drive(noise, seed: int, frames: int | None = None, landmark_range: f
 
 
 def nees_run(args) -> np.ndarray:
-    """One Monte Carlo task: the pose NEES over time of one EKF linearisation on one seed's drive, the
-    drive simulated with ``drive_noise`` and the EKF run with ``cfg.noise``."""
-    from vislam.bench import runner
+    """One Monte Carlo task: the pose NEES over time of one EKF linearisation (``estimator`` None) or of
+    the user's estimator of the spec ``estimator`` on one seed's drive, the drive simulated with
+    ``drive_noise`` and the estimator run with ``cfg.noise``."""
+    from vislam.bench import plugin, runner
 
-    seed, variant, cfg, frames, landmark_range, drive_noise = args
+    seed, variant, cfg, frames, landmark_range, drive_noise, estimator = args
     dataset = matched_drive(drive_noise, seed, frames, landmark_range)
-    run_cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, mode="slam", linearisation=variant))
-    est = runner.run(dataset, "ekf", run_cfg, progress=False).estimate
+    if estimator is None:
+        run_cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, mode="slam", linearisation=variant))
+        est = runner.run(dataset, "ekf", run_cfg, progress=False).estimate
+    else:
+        est = _finished(runner.run(dataset, "plugin", cfg, progress=False, estimator=estimator))
+        if est.pose_cov is None:
+            raise plugin.EstimatorError(f"estimator {variant}: result() has no pose_cov, which the Monte Carlo NEES needs")
     return metrics.pose_d2(est.world_T_imu, est.pose_cov, dataset.gt_world_T_imu)
+
+
+def _finished(result) -> Estimate:
+    """The estimate of a run that did not fail; `plugin.EstimatorFailed` for one that did."""
+    from vislam.bench import plugin
+
+    if result.failed:
+        raise plugin.EstimatorFailed(result.label, **result.failed)
+    return result.estimate
 
 
 def time_mean_bounds(run_means: np.ndarray, dof: int = 6, level: float = 0.95) -> tuple[float, float]:
@@ -223,16 +269,20 @@ def time_mean_bounds(run_means: np.ndarray, dof: int = 6, level: float = 0.95) -
 
 
 def monte_carlo(cfg, runs: int, jobs: int = 1, frames: int | None = None, variants=VARIANTS,
-                landmark_range: float | None = None, scheduler: str | None = None, drive_noise=None) -> dict:
-    """ANEES over time of each EKF linearisation over seeds ``0..runs-1``, with the 95% bounds of one
-    instant (`chi2.mean_bounds`) and the test of its mean over time (`time_mean_bounds`). The drives
-    are simulated with ``drive_noise`` (default: ``cfg.noise``, the matched case), the EKF runs with
-    ``cfg.noise``. Each (seed, linearisation) is a task, run here, on ``jobs`` local Dask workers or on
-    the cluster at ``scheduler`` (`vislam.bench.parallel`)."""
-    from vislam.bench import parallel
+                landmark_range: float | None = None, scheduler: str | None = None, drive_noise=None,
+                estimator: str | None = None) -> dict:
+    """ANEES over time of each EKF linearisation of ``variants`` (or, given the ``MODULE:CLASS`` spec
+    ``estimator``, of that `vislam.Estimator` alone, under its class name) over seeds ``0..runs-1``, with
+    the 95% bounds of one instant (`chi2.mean_bounds`) and the test of its mean over time
+    (`time_mean_bounds`). The drives are simulated with ``drive_noise`` (default: ``cfg.noise``, the
+    matched case), the estimator runs with ``cfg.noise``. Each (seed, linearisation) is a task, run here,
+    on ``jobs`` local Dask workers or on the cluster at ``scheduler`` (`vislam.bench.parallel`)."""
+    from vislam.bench import parallel, plugin
 
+    if estimator is not None:
+        variants = (plugin.label(plugin.load(estimator)),)
     drive_noise = cfg.noise if drive_noise is None else drive_noise
-    tasks = [(seed, variant, cfg, frames, landmark_range, drive_noise) for seed in range(runs) for variant in variants]
+    tasks = [(seed, variant, cfg, frames, landmark_range, drive_noise, estimator) for seed in range(runs) for variant in variants]
     d2 = {}
     with parallel.Pool(jobs, scheduler) as pool:
         for i, result in pool.as_completed(nees_run, tasks):
@@ -243,7 +293,8 @@ def monte_carlo(cfg, runs: int, jobs: int = 1, frames: int | None = None, varian
     lo, hi = chi2.mean_bounds(6, runs)
     out = {"runs": runs, "bounds": (lo, hi), "t": t - t[0], "anees": {}, "summary": {},
            "landmark_range_m": float(_default_range() if landmark_range is None else landmark_range),
-           "matched": drive_noise == cfg.noise, "init_max_depth_m": cfg.noise.init_max_depth, "init_sightings": cfg.noise.init_sightings}
+           "matched": drive_noise == cfg.noise, "init_max_depth_m": cfg.noise.init_max_depth, "init_sightings": cfg.noise.init_sightings,
+           "estimator": variants[0] if estimator is not None else None}
     for name in variants:
         per_run = np.array([d2[seed, name] for seed in range(runs)])
         anees = per_run.mean(axis=0)
@@ -301,9 +352,10 @@ def write_report(out, mc: dict, cfg) -> None:
     files.write_json(out / "consistency.json", {"runs": mc["runs"], "bounds": [lo, hi], "summary": mc["summary"],
                                                 "landmark_range_m": mc["landmark_range_m"],
                                                 "init_max_depth_m": mc["init_max_depth_m"], "init_sightings": mc["init_sightings"],
-                                                "t": mc["t"], "anees": mc["anees"]})
+                                                "estimator": mc["estimator"], "t": mc["t"], "anees": mc["anees"]})
     (out / "config.toml").write_text(config.to_toml(cfg))
-    header = ("| EKF linearisation | mean ANEES | its 95% bounds | verdict | final ANEES | time in bounds |\n"
+    column = "estimator" if mc["estimator"] else "EKF linearisation"
+    header = (f"| {column} | mean ANEES | its 95% bounds | verdict | final ANEES | time in bounds |\n"
               "|---|---|---|---|---|---|\n")
     rows = "".join(f"| {name} | {s['anees_mean']:.2f} | [{s['mean_bounds'][0]:.2f}, {s['mean_bounds'][1]:.2f}] | "
                    f"{verdict(s)} | {s['anees_final']:.2f} | {100 * s['fraction_in_bounds']:.0f}% |\n"
@@ -318,7 +370,7 @@ def write_report(out, mc: dict, cfg) -> None:
         "<!doctype html><html><head><meta charset='utf-8'><title>vislam consistency</title></head><body "
         "style='font-family:sans-serif;max-width:900px;margin:2em auto'><h1>Monte Carlo NEES</h1>"
         f"<p>{html.escape(setup_text(mc))}</p>"
-        "<table border=1 cellpadding=4><tr><th>EKF linearisation</th><th>mean ANEES</th><th>its 95% bounds</th>"
+        f"<table border=1 cellpadding=4><tr><th>{column}</th><th>mean ANEES</th><th>its 95% bounds</th>"
         "<th>verdict</th><th>final ANEES</th><th>time in bounds</th></tr>"
         f"{html_rows}</table><img style='max-width:100%' src='data:image/png;base64,{img}'></body></html>")
 
@@ -353,19 +405,31 @@ def matched(cfg, num_frames: int):
     )
 
 
-def check(dataset, cfg) -> tuple[ConsistencyReport, Estimate, Estimate]:
-    """The EKF of ``cfg.ekf.linearisation`` against iSAM2 on ``dataset``, in the `matched` configuration."""
+def check(dataset, cfg, estimator=None, limits: Limits = Limits()) -> tuple[ConsistencyReport, Estimate, Estimate]:
+    """The EKF of ``cfg.ekf.linearisation`` against iSAM2 on ``dataset``, in the `matched` configuration,
+    at ``limits``. ``estimator`` in place of that EKF: a `vislam.Estimator` class or its ``MODULE:CLASS``
+    spec (run with ``cfg.noise``; `plugin.EstimatorFailed` when it raises), or an `Estimate` it already made
+    of ``dataset``'s frames."""
     from vislam.bench import runner
 
     run_cfg = matched(cfg, dataset.num_frames)
-    ekf = runner.run(dataset, "ekf", run_cfg).estimate
+    if isinstance(estimator, Estimate):
+        if len(estimator.world_T_imu) != dataset.num_frames:
+            raise ValueError(f"the estimate has {len(estimator.world_T_imu)} poses for {dataset.num_frames} frames")
+        est = estimator
+    elif estimator is None:
+        est = runner.run(dataset, "ekf", run_cfg).estimate
+    else:
+        est = _finished(runner.run(dataset, "plugin", run_cfg, estimator=estimator))
     smoother = runner.run(dataset, "isam2", run_cfg, marginal_ids=final_landmarks(dataset)).estimate
-    return compare(ekf, smoother), ekf, smoother
+    return compare(est, smoother, limits), est, smoother
 
 
-def write_check(out, name: str, report: ConsistencyReport, ekf: Estimate, smoother: Estimate, cfg) -> None:
+def write_check(out, name: str, report: ConsistencyReport, ekf: Estimate, smoother: Estimate, cfg,
+                label: str | None = None) -> None:
     """``consistency.json``, the two figures (pose d2 and covariance ratio over time, with their limits),
-    ``report.md``/``report.html`` and the resolved ``config.toml`` into ``out``."""
+    ``report.md``/``report.html`` and the resolved ``config.toml`` into ``out``. ``label``: the class name
+    of the user's estimator that was checked in place of the EKF of ``cfg.ekf.linearisation``."""
     import base64
     import html
 
@@ -376,50 +440,52 @@ def write_check(out, name: str, report: ConsistencyReport, ekf: Estimate, smooth
 
     from vislam.bench import config, files
 
+    limits, linearisation = report.limits, cfg.ekf.linearisation
+    who = label or "EKF"  # in the figures and tables
     diff = metrics.ekf_vs_smoother(ekf, smoother)
     frames, ratios = covariance_ratios(ekf, smoother)
     figs = []
     fig, ax = plt.subplots(figsize=(7.5, 3.5))
-    ax.semilogy(np.maximum(diff.pose_d2, 1e-6), lw=1, color="tab:blue", label="pose d² (EKF vs iSAM2 online)")
-    ax.axhline(D2_MEDIAN_MAX, color="tab:green", ls="--", label=f"median limit {D2_MEDIAN_MAX}")
-    ax.axhline(D2_P95_MAX, color="tab:red", ls="--", label=f"95th percentile limit {D2_P95_MAX}")
+    ax.semilogy(np.maximum(diff.pose_d2, 1e-6), lw=1, color="tab:blue", label=f"pose d² ({who} vs iSAM2 online)")
+    ax.axhline(limits.d2_median_max, color="tab:green", ls="--", label=f"median limit {limits.d2_median_max}")
+    ax.axhline(limits.d2_p95_max, color="tab:red", ls="--", label=f"95th percentile limit {limits.d2_p95_max}")
     ax.set_xlabel("frame"), ax.set_ylabel("d²"), ax.legend(fontsize=7)
-    figs.append(("pose_d2.png", "Per-pose d² of the EKF against iSAM2's online estimate, with the median and tail limits."))
+    figs.append(("pose_d2.png", f"Per-pose d² of the {who} against iSAM2's online estimate, with the median and tail limits."))
     fig.tight_layout(), fig.savefig(out / figs[-1][0], dpi=110), plt.close(fig)
     fig, ax = plt.subplots(figsize=(7.5, 3.5))
     if frames.size:
         ax.semilogy(frames, ratios[:, 0], "o-", ms=3, color="tab:blue", label="smallest eigenvalue of (P_ekf, P_sm)")
         ax.semilogy(frames, ratios[:, -1], "o-", ms=3, color="tab:gray", label="largest")
     ax.axhline(1.0, color="black", lw=0.8)
-    ax.axhline(COVARIANCE_RATIO_MIN, color="tab:red", ls="--", label="limit 1/√2 (every frame)")
+    ax.axhline(limits.covariance_ratio_min, color="tab:red", ls="--", label=f"limit {limits.covariance_ratio_min:.3g} (every frame)")
     ax.set_xlabel("frame"), ax.set_ylabel("variance ratio"), ax.legend(fontsize=7)
-    figs.append(("covariance_ratio.png", "Generalised eigenvalues of the EKF's pose covariance against the smoother's "
-                                         "online marginal at the sampled frames: below 1, the EKF is more confident."))
+    figs.append(("covariance_ratio.png", f"Generalised eigenvalues of the {who}'s pose covariance against the smoother's "
+                                         f"online marginal at the sampled frames: below 1, the {who} is more confident."))
     fig.tight_layout(), fig.savefig(out / figs[-1][0], dpi=110), plt.close(fig)
-    linearisation = cfg.ekf.linearisation
-    summary = {"dataset": name, "linearisation": linearisation, "passed": report.passed, "failures": report.failures,
+    lm_min = landmark_fraction_min(report.landmarks_compared, limits.landmark_alpha)
+    summary = {"dataset": name, "linearisation": None if label else linearisation, "estimator": label,
+               "passed": report.passed, "failures": report.failures,
                "d2_median": report.d2_median, "d2_p95": report.d2_p95, "landmark_fraction": report.landmark_fraction,
                "landmarks_compared": report.landmarks_compared, "traj_rmse_m": report.traj_rmse_m,
                "position_sigma_m": report.position_sigma_m, "travelled_m": report.travelled_m,
                "covariance_ratio": report.covariance_ratio, "landmark_covariance_ratio": report.landmark_covariance_ratio,
-               "limits": {"d2_median_max": D2_MEDIAN_MAX, "d2_p95_max": D2_P95_MAX,
-                          "landmark_fraction_min": landmark_fraction_min(report.landmarks_compared),
-                          "traj_rmse_sigma_max": TRAJ_SIGMA_MAX,
-                          "covariance_ratio_min": COVARIANCE_RATIO_MIN}}
+               "limits": {"d2_median_max": limits.d2_median_max, "d2_p95_max": limits.d2_p95_max,
+                          "landmark_fraction_min": lm_min, "traj_rmse_sigma_max": limits.traj_sigma_max,
+                          "covariance_ratio_min": limits.covariance_ratio_min}}
     files.write_json(out / "consistency.json", summary)
     (out / "config.toml").write_text(config.to_toml(matched(cfg, len(ekf.world_T_imu))))
-    rows = [("pose d² median", f"{report.d2_median:.3g}", f"≤ {D2_MEDIAN_MAX}"),
-            ("pose d² 95th percentile", f"{report.d2_p95:.3g}", f"≤ {D2_P95_MAX}"),
+    ratio_limit = ("≥ 1/√2 = " if limits.covariance_ratio_min == COVARIANCE_RATIO_MIN else "≥ ") + f"{limits.covariance_ratio_min:.3f}"
+    rows = [("pose d² median", f"{report.d2_median:.3g}", f"≤ {limits.d2_median_max}"),
+            ("pose d² 95th percentile", f"{report.d2_p95:.3g}", f"≤ {limits.d2_p95_max}"),
             (f"landmarks with d² ≤ 9 (of {report.landmarks_compared})", f"{100 * report.landmark_fraction:.1f}%",
-             f"≥ {100 * landmark_fraction_min(report.landmarks_compared):.1f}%"),
+             f"≥ {100 * lm_min:.1f}%"),
             ("trajectory difference RMSE", f"{report.traj_rmse_m:.3g} m",
-             f"≤ {TRAJ_SIGMA_MAX:.2f} × the EKF's RMS position sigma {report.position_sigma_m:.3g} m"),
-            ("covariance ratio (smallest eigenvalue, every sampled frame)",
-             _g(report.covariance_ratio), f"≥ 1/√2 = {COVARIANCE_RATIO_MIN:.3f}"),
-            ("landmark covariance ratio (smallest eigenvalue, median over the last frame's landmarks)", _g(report.landmark_covariance_ratio),
-             f"≥ 1/√2 = {COVARIANCE_RATIO_MIN:.3f}")]
+             f"≤ {limits.traj_sigma_max:.2f} × the {who}'s RMS position sigma {report.position_sigma_m:.3g} m"),
+            ("covariance ratio (smallest eigenvalue, every sampled frame)", _g(report.covariance_ratio), ratio_limit),
+            ("landmark covariance ratio (smallest eigenvalue, median over the last frame's landmarks)",
+             _g(report.landmark_covariance_ratio), ratio_limit)]
     verdict = "all checks pass" if report.passed else "FAILED: " + "; ".join(report.failures)
-    title = f"vislam consistency: the {linearisation} EKF against iSAM2 on {name}"
+    title = f"vislam consistency: {label or f'the {linearisation} EKF'} against iSAM2 on {name}"
     md = [f"# {title}", "", __doc__.split("The covariance check.")[1].split("`monte_carlo`")[0].strip().replace("\n", " "), "", verdict, "",
           "| check | value | limit |", "|---|---|---|"] + [f"| {a} | {b} | {c} |" for a, b, c in rows] + [""]
     md += [f"![{c}]({f})\n\n*{c}*\n" for f, c in figs]

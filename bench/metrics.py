@@ -130,14 +130,17 @@ class Differences:
 
 
 def ekf_vs_smoother(ekf, smoother) -> Differences:
-    """`Differences` of two `vislam.core.estimation.Estimate` on the same frames (the EKF's with covariances)."""
+    """`Differences` of two `vislam.core.estimation.Estimate` on the same frames; the d2 are NaN where the
+    first has no pose (or landmark) covariances."""
     common, ie, js = common_landmarks(ekf.landmark_ids, smoother.landmark_ids)
     return Differences(
-        pose_d2=pose_d2(ekf.world_T_imu, ekf.pose_cov, smoother.world_T_imu),
+        pose_d2=(np.full(len(ekf.world_T_imu), np.nan) if ekf.pose_cov is None
+                 else pose_d2(ekf.world_T_imu, ekf.pose_cov, smoother.world_T_imu)),
         position=np.linalg.norm(ekf.world_T_imu[:, :3, 3] - smoother.world_T_imu[:, :3, 3], axis=1),
         landmark_ids=common,
         landmark_distance=np.linalg.norm(ekf.landmarks[ie] - smoother.landmarks[js], axis=1),
-        landmark_d2=landmark_d2(ekf.landmarks[ie], ekf.landmark_cov[ie], smoother.landmarks[js]),
+        landmark_d2=(np.full(common.size, np.nan) if ekf.landmark_cov is None
+                     else landmark_d2(ekf.landmarks[ie], ekf.landmark_cov[ie], smoother.landmarks[js])),
     )
 
 
