@@ -21,7 +21,7 @@ def settings(cfg: RunConfig, window: int | None = None, velocity_bias: bool = Tr
     """The fit's settings for a run of ``cfg``: the kernel choice looks inside its reprojection floor, at its
     robust threshold (the windows' Huber too)."""
     floor = cfg.isam2.reprojection_floor_px if cfg.isam2.reprojection_probability is not None else math.inf
-    changes = {"fit_velocity_bias": velocity_bias, "gate_px": floor}
+    changes = {"fit_velocity_bias": velocity_bias, "gate_px": floor}  # right_sigma_ratio: chosen by the fit
     if cfg.isam2.robust_k is not None:
         changes["huber_k"] = cfg.isam2.robust_k
     if window is not None:
@@ -52,7 +52,8 @@ def describe(result: Calibration) -> str:
         f"pixel_sigma   = {n.pixel_sigma:.4g}  # px",
     ]
     if any(n.velocity_bias):
-        lines.append(f"velocity_bias = {toml_value(tuple(float(f'{v:.4g}') for v in n.velocity_bias))}  # [v; w], m/s and rad/s")
+        lines.append(f"velocity_bias = {toml_value(tuple(float(f'{v:.4g}') for v in n.velocity_bias))}  # [v; w], m/s and rad/s "
+                     "(the forward speed's is not fitted: a stereo scale error imitates it)")
     state = "converged" if result.converged else "did NOT converge"
     lines.append(f"{state} after {result.iterations} iteration(s); {result.windows} windows "
                  f"({result.windows_failed} failed), {result.observations} stereo observations")
@@ -63,6 +64,14 @@ def describe(result: Calibration) -> str:
     else:
         v = ", ".join(f"{name} {value:.3g}" for name, value in result.kernel_variance.items())
         lines.append(f"{tail}; asymptotic variance {v}: robust_kernel = \"{result.robust_kernel}\"")
+    if result.right_sigma is not None:
+        choice = result.right_sigma
+        if choice.mean_square:
+            table = ", ".join(f"{r:g}: {1e4 * m:.3g}" for r, m in choice.mean_square.items())
+            lines.append(f"vision-only step error against the velocities (mean square, cm^2) by right_sigma_ratio {table}, "
+                         f"over {choice.steps} steps: right_sigma_ratio = {choice.ratio:g}")
+        else:
+            lines.append(f"only {choice.steps} steps with enough landmarks to compare vision with the velocities: right_sigma_ratio = 1")
     weak = [c for c in COMPONENTS if not result.identifiable.get(c, False)]
     if weak:
         lines.append(f"not identifiable from this data (kept at the starting value): {', '.join(weak)}")
@@ -76,9 +85,18 @@ def toml_text(result: Calibration, names: list[str]) -> str:
              f"pixel_sigma = {toml_value(float(n.pixel_sigma))}"]
     if any(n.velocity_bias):
         lines.append(f"velocity_bias = {toml_value(tuple(float(v) for v in n.velocity_bias))}")
-    if result.robust_kernel is not None:
-        lines += ["", "[isam2]"] + [f"{key} = {toml_value(value)}" for key, value in KERNEL_SETTINGS[result.robust_kernel].items()]
+    isam2 = isam2_settings(result)
+    if isam2:
+        lines += ["", "[isam2]"] + [f"{key} = {toml_value(value)}" for key, value in isam2.items()]
     return "\n".join(lines) + "\n"
+
+
+def isam2_settings(result: Calibration) -> dict:
+    """The [isam2] settings the fit chose: the kernel's (`KERNEL_SETTINGS`) and the right image's sigma ratio."""
+    out = dict(KERNEL_SETTINGS[result.robust_kernel]) if result.robust_kernel is not None else {}
+    if result.right_sigma is not None:
+        out["right_sigma_ratio"] = result.right_sigma_ratio
+    return out
 
 
 # The [isam2] settings that come with the chosen kernel. GTSAM weighs a robust factor when it linearises
@@ -93,11 +111,8 @@ KERNEL_SETTINGS = {"huber": {"robust_kernel": "huber"},
 
 
 def apply(cfg: RunConfig, result: Calibration) -> RunConfig:
-    """``cfg`` with the fitted noise and the kernel (`KERNEL_SETTINGS`) the fit chose, when it could."""
-    if result.robust_kernel is None:
-        return dataclasses.replace(cfg, noise=result.noise)
-    return dataclasses.replace(cfg, noise=result.noise,
-                               isam2=dataclasses.replace(cfg.isam2, **KERNEL_SETTINGS[result.robust_kernel]))
+    """``cfg`` with the fitted noise and the [isam2] settings the fit chose (`isam2_settings`)."""
+    return dataclasses.replace(cfg, noise=result.noise, isam2=dataclasses.replace(cfg.isam2, **isam2_settings(result)))
 
 
 def write_toml(path: Path, result: Calibration, names: list[str]) -> None:

@@ -33,7 +33,14 @@ fitted with the variances: ``b <- b + median(e_k / tau_k)``, where the between-f
 ``e_k`` (our ``[dp; dtheta]`` order) is the motion the visual constraints took away from the
 integrated velocities. The window solutions absorb part of a bias, so each step under-corrects and
 the iteration approaches the fixed point from one side (dividing by ``1 - h`` overshoots and
-oscillates on drives with few features).
+oscillates on drives with few features). The forward speed's bias is not fitted
+(``velocity_bias_axes``): a stereo depth scale error ``s`` (a baseline or a disparity offset off; the
+upstream tracks show ~1% of it) makes the visual forward motion ``(1 + s) v tau`` and a bias ``b``
+makes the measured one ``(v + b) tau``, the same residual while the speed stays near constant, as it
+does over a drive's windows: the data cannot tell them apart, and a fitted ``b`` then moves dead
+reckoning by the vision's scale error (0036: 0.25 m/s). The other axes have no such double: the
+vehicle's lateral and vertical velocities are near zero, so a scale error makes no residual there,
+and rotation is scale-free.
 
 The smoother's robust kernel is chosen by the asymptotic variance it would give on these residuals
 (Huber 1964; Hampel et al., *Robust Statistics*, 1986, 4.2): an M-estimator with the radial weight
@@ -89,8 +96,12 @@ class CalibrationConfig:
     min_redundancy: float = 20.0  # per component; below it the value is kept and reported
     max_leverage: float = 0.95  # residual components with a larger leverage carry no information
     huber_k: float = 2.8  # on the whitened stereo residual, as the smoother's default
+    right_sigma_ratio: float = 1.0  # of uR in tracked sightings (ISAM2Config.right_sigma_ratio), as the smoother's
     gate_px: float = 10.0  # the smoother's reprojection floor (ISAM2Config.reprojection_floor_px): the kernel choice's bound
     fit_velocity_bias: bool = True
+    fit_right_sigma_ratio: bool = True  # choose right_sigma_ratio first (`select_right_sigma_ratio`)
+    # The axes [v; w] of the velocity bias the fit estimates (module docstring): not the forward speed's.
+    velocity_bias_axes: tuple[bool, ...] = (False, True, True, True, True, True)
     lm_iterations: int = 30
 
     def __post_init__(self):
@@ -120,6 +131,11 @@ class Calibration:
     outlier_fraction: float = 0.0  # of stereo residual components with |t| > TAIL (a Gaussian has 0.27%)
     tail_components: int = 0  # the components behind outlier_fraction and kernel_variance
     kernel_variance: dict[str, float] = field(default_factory=dict)  # asymptotic V per kernel (module docstring)
+    right_sigma: RightSigmaChoice | None = None  # `select_right_sigma_ratio`'s choice (fit_right_sigma_ratio)
+
+    @property
+    def right_sigma_ratio(self) -> float:
+        return 1.0 if self.right_sigma is None else self.right_sigma.ratio
 
     @property
     def robust_kernel(self) -> str | None:
@@ -135,6 +151,8 @@ class Calibration:
             "windows_failed": self.windows_failed, "observations": self.observations,
             "outlier_fraction": self.outlier_fraction, "tail_components": self.tail_components,
             "kernel_variance": self.kernel_variance, "robust_kernel": self.robust_kernel, "history": self.history,
+            "right_sigma_ratio": self.right_sigma_ratio,
+            "right_sigma_mean_square_m2": None if self.right_sigma is None else self.right_sigma.mean_square,
         }
 
 
@@ -148,6 +166,7 @@ class _Window:
     frames: np.ndarray  # (n,) frame of each stereo row
     ids: np.ndarray  # (n,) landmark id
     z: np.ndarray  # (n, 4)
+    tracked: np.ndarray  # (n,) bool: a sighting after the landmark's first usable one in the drive
     values: gtsam.Values | None = None  # the last solution (warm start)
 
 
@@ -156,6 +175,10 @@ def _windows(dataset: Dataset, noise: NoiseModel, length: int) -> list[_Window]:
     valid (disparity/depth gates), one per landmark and frame, landmarks seen at least twice."""
     out = []
     T = dataset.num_frames
+    obs = dataset.observations
+    usable = dataset.camera.valid(obs.pixels, noise.min_disparity, noise.max_depth) if obs.count else np.zeros(0, bool)
+    first_frame = np.full(int(obs.landmark_ids.max()) + 1 if obs.count else 0, T)
+    np.minimum.at(first_frame, obs.landmark_ids[usable], obs.frames_of_rows()[usable])
     starts = list(range(0, max(T - length // 2, 1), length))
     for i, a in enumerate(starts):
         b = starts[i + 1] if i + 1 < len(starts) else T
@@ -172,28 +195,36 @@ def _windows(dataset: Dataset, noise: NoiseModel, length: int) -> list[_Window]:
         uniq, counts = np.unique(ids, return_counts=True)
         twice = np.isin(ids, uniq[counts >= 2])
         if np.any(twice):  # a window without stereo rows tells nothing: its poses follow the velocities
-            out.append(_Window(dataset, a, b, fr[twice], ids[twice], z[twice]))
+            out.append(_Window(dataset, a, b, fr[twice], ids[twice], z[twice], fr[twice] > first_frame[ids[twice]]))
     return out
 
 
-def _graph(w: _Window, noise: NoiseModel, huber_k: float) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+def _graph(w: _Window, noise: NoiseModel, huber_k: float, right_sigma_ratio: float = 1.0,
+           motion: bool = True) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
     """The window's graph (prior, then between factors, then stereo factors: the row order the
     statistics rely on) and its initial values (the last solution, else dead reckoning and the
-    triangulation at each landmark's first sighting)."""
+    triangulation at each landmark's first sighting). ``motion = False`` leaves the between factors out
+    (the vision-only solve of `select_right_sigma_ratio`), but for steps into a frame without stereo rows,
+    which keep the measured motion tightly: such a frame is otherwise indeterminate."""
     ds = w.dataset
     g = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     pose = np.eye(4)
     g.add(gtsam.PriorFactorPose3(X(w.start), factors.pose3(pose), gtsam.noiseModel.Isotropic.Sigma(6, _GAUGE_SIGMA)))
     poses = {w.start: pose}
+    seen = set(w.frames.tolist())
     for k in range(w.start + 1, w.stop):
         tau = float(ds.timestamps[k] - ds.timestamps[k - 1])
         u = noise.corrected(ds.velocities[k - 1])
-        g.add(factors.between_factor(k, u, tau, noise))
+        if motion:
+            g.add(factors.between_factor(k, u, tau, noise))
+        elif k not in seen:
+            g.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), factors.pose3(motion_increment(u, tau)),
+                                           gtsam.noiseModel.Isotropic.Sigma(6, _GAUGE_SIGMA)))
         pose = pose @ motion_increment(u, tau)
         poses[k] = pose
-    stereo = factors.StereoFactory(ds.camera, noise.pixel_sigma, huber_k)
-    for f in stereo.of_sightings(w.frames, w.ids, w.z):
+    stereo = factors.StereoFactory(ds.camera, noise.pixel_sigma, huber_k, right_sigma_ratio=right_sigma_ratio)
+    for f in stereo.of_sightings(w.frames, w.ids, w.z, w.tracked):
         g.add(f)
     if w.values is not None:
         return g, w.values
@@ -276,7 +307,7 @@ def _leverages(gfg: gtsam.GaussianFactorGraph, rows: int) -> tuple[np.ndarray, n
 def _studentised(w: _Window, noise: NoiseModel, cfg: CalibrationConfig):
     """Solve one window; its between residuals (n-1, 6) in our axis order with their leverages, the
     between residuals in per-second units, and the stereo residuals (3 n,) with leverages."""
-    g, initial = _graph(w, noise, cfg.huber_k)
+    g, initial = _graph(w, noise, cfg.huber_k, cfg.right_sigma_ratio)
     sol = factors.solve_batch(g, initial, "lm", cfg.lm_iterations, 1e-6, 1e-9)
     w.values = sol
     rows = 6 + 6 * (w.stop - w.start - 1) + 3 * w.ids.size
@@ -289,6 +320,78 @@ def _studentised(w: _Window, noise: NoiseModel, cfg: CalibrationConfig):
     # visual motion less the measured one, which a velocity bias b makes -tau b
     per_second = -rb * np.sqrt(np.asarray(noise.process_noise) / tau[:, None])
     return rb, hb, per_second, r[6 + 6 * nb:], h[6 + 6 * nb:], unweighted(r[6 + 6 * nb:], cfg.huber_k)
+
+
+RIGHT_SIGMA_RATIOS = (1.0, 3.0, 10.0, 30.0)  # the candidates of `select_right_sigma_ratio`, a factor ~3 apart
+STEP_LANDMARKS = 8  # landmarks both frames of a step must see for the step to count (as the extrinsic check's pairs)
+MIN_STEPS = 30  # steps that count, below which the choice is not made (the ratio stays 1)
+
+
+@dataclass
+class RightSigmaChoice:
+    """`select_right_sigma_ratio`'s choice and, per candidate, the mean squared step error (m^2)
+    with its standard error against the best candidate's (paired over the same steps)."""
+
+    ratio: float
+    mean_square: dict[float, float]
+    standard_error: dict[float, float]
+    steps: int
+
+
+def _vision_steps(w: _Window, noise: NoiseModel, cfg: CalibrationConfig, ratio: float) -> np.ndarray:
+    """The window solved from its stereo factors alone (``ratio`` for uR of tracked sightings); the
+    translation (m) of each step's visual motion less the velocities' motion, (n, 3) in the frame of
+    the step's start, for the steps whose frames share ``STEP_LANDMARKS`` landmarks."""
+    g, initial = _graph(dataclasses.replace(w, values=None), noise, cfg.huber_k, ratio, motion=False)
+    sol = factors.solve_batch(g, initial, "lm", cfg.lm_iterations, 1e-6, 1e-9)
+    ids_of = {k: set(w.ids[w.frames == k].tolist()) for k in range(w.start, w.stop)}
+    out = []
+    for k in range(w.start + 1, w.stop):
+        if len(ids_of[k] & ids_of[k - 1]) >= STEP_LANDMARKS:
+            visual = sol.atPose3(X(k - 1)).inverse().compose(sol.atPose3(X(k))).matrix()
+            tau = float(w.dataset.timestamps[k] - w.dataset.timestamps[k - 1])
+            measured = motion_increment(noise.corrected(w.dataset.velocities[k - 1]), tau)
+            out.append(visual[:3, 3] - measured[:3, 3])
+    return np.array(out).reshape(-1, 3)
+
+
+def select_right_sigma_ratio(datasets: list[Dataset], noise: NoiseModel = NoiseModel(),
+                             config: CalibrationConfig = CalibrationConfig(),
+                             candidates=RIGHT_SIGMA_RATIOS) -> RightSigmaChoice:
+    """The ``right_sigma_ratio`` whose vision-only motion agrees best with the velocities.
+
+    Each window is solved from its stereo factors alone (its first pose held) with each candidate
+    ratio, and each step's visual translation is compared with the one the velocities integrate to.
+    Over one step the velocities' own error is far below the vision's (their white noise, from their
+    second differences, is ~1e-6 m^2/s on the upstream drives against ~1e-2 for the disagreement), and
+    it is the same for every candidate, so the candidate with the smallest mean squared difference is
+    the stereo model under which vision measures motion best: a right image whose tracks drift from
+    the stereo match of the first sighting (the upstream KLT tracker follows each point separately in
+    each image) is worth less in later sightings; one matched to the left in every frame is not. Of the
+    candidates within one standard error (of the paired differences over the same steps) of the best,
+    the smallest is chosen (the one-standard-error rule; Hastie, Tibshirani & Friedman, *The Elements
+    of Statistical Learning*, 2009, 7.10). Windows that fail to solve for a candidate are left out of
+    every candidate; with fewer than ``MIN_STEPS`` steps (a drive with a few features a frame) nothing
+    is chosen and the ratio stays 1."""
+    windows = [w for ds in datasets for w in _windows(ds, noise, config.window)]
+    per_window = []
+    for w in windows:
+        try:
+            steps = [_vision_steps(w, noise, config, ratio) for ratio in candidates]
+        except (RuntimeError, np.linalg.LinAlgError):
+            continue
+        per_window.append(steps)
+    squares = np.array([np.concatenate([np.sum(w[i] ** 2, axis=1) for w in per_window] or [np.zeros(0)])
+                        for i in range(len(candidates))])
+    if squares.shape[1] < MIN_STEPS:
+        return RightSigmaChoice(1.0, {}, {}, int(squares.shape[1]))
+    mean = squares.mean(axis=1)
+    best = int(np.argmin(mean))
+    se = np.array([np.std(squares[i] - squares[best], ddof=1) / np.sqrt(squares.shape[1]) if squares.shape[1] > 1 else 0.0
+                   for i in range(len(candidates))])
+    chosen = next(i for i in range(len(candidates)) if mean[i] - mean[best] <= se[i])
+    return RightSigmaChoice(float(candidates[chosen]), dict(zip(map(float, candidates), mean.tolist())),
+                            dict(zip(map(float, candidates), se.tolist())), int(squares.shape[1]))
 
 
 def unweighted(r: np.ndarray, k: float) -> np.ndarray:
@@ -369,8 +472,12 @@ def _solve_windows(windows: list[_Window], noise: NoiseModel, config: Calibratio
 def calibrate(datasets: list[Dataset], noise: NoiseModel = NoiseModel(), config: CalibrationConfig = CalibrationConfig(),
               progress=None) -> Calibration:
     """Fit ``process_noise``, ``pixel_sigma`` and ``velocity_bias`` of ``noise`` to the datasets, pooled
-    (module docstring). ``progress``: None, or a callable told ``progress(windows_per_iteration)`` after
-    each window solve."""
+    (module docstring), after choosing the smoother's ``right_sigma_ratio`` (`select_right_sigma_ratio`,
+    with ``fit_right_sigma_ratio``), with which the windows are then built. ``progress``: None, or a
+    callable told ``progress(windows_per_iteration)`` after each window solve."""
+    right_sigma = select_right_sigma_ratio(datasets, noise, config) if config.fit_right_sigma_ratio else None
+    if right_sigma is not None:
+        config = dataclasses.replace(config, right_sigma_ratio=right_sigma.ratio)
     windows = [w for ds in datasets for w in _windows(ds, noise, config.window)]
     q = np.asarray(noise.process_noise, dtype=float).copy()
     pixel = float(noise.pixel_sigma)
@@ -394,7 +501,7 @@ def calibrate(datasets: list[Dataset], noise: NoiseModel = NoiseModel(), config:
             use = res.between_leverage[:, a] < config.max_leverage
             if identifiable[COMPONENTS[a]] and np.any(use):
                 scale[a] = robust_scale(res.between[use, a] / np.sqrt(1 - res.between_leverage[use, a]))
-                if config.fit_velocity_bias:
+                if config.fit_velocity_bias and config.velocity_bias_axes[a]:
                     step_bias[a] = float(np.median(res.per_second[use, a]))
         use = res.pixel_leverage < config.max_leverage
         t_pixel = res.pixel[use] / np.sqrt(1 - res.pixel_leverage[use])
@@ -436,7 +543,7 @@ def calibrate(datasets: list[Dataset], noise: NoiseModel = NoiseModel(), config:
         variance = {name: asymptotic_variance(*kernel_weights(name, r, config.huber_k), r) for name in ROBUST_KERNELS}
     return Calibration(fitted, converged, iteration, redundancy, identifiable, history, len(windows), failed,
                        int(sum(w.ids.size for w in windows)), float(np.mean(np.abs(tail) > TAIL)) if n else 0.0, n,
-                       variance)
+                       variance, right_sigma)
 
 
 def kernel_weights(kernel: str, r: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:

@@ -40,6 +40,10 @@ class ISAM2Config:
     # exceed the 1 px model; the robust kernel handles those, the gate is for gross errors.
     reprojection_floor_px: float = 10.0
     min_depth: float = 0.1  # m; an existing landmark must be this far in front of the predicted camera
+    # uR's sigma in a landmark's sightings after its first, in units of its sigma there (`factors`):
+    # 1 for a right image matched to the left in every frame; `vislam calibrate` fits it from the data
+    # for trackers whose right tracks drift (`calibration.select_right_sigma_ratio`).
+    right_sigma_ratio: float = 1.0
     # Frames kept in the smoother (vislam.smoothers.fixed_lag): the cost per frame stays flat however long
     # the drive. 0 = keep everything (full smoothing, what the consistency check compares against).
     fixed_lag: int = 100
@@ -95,6 +99,8 @@ class ISAM2Config:
         lag = self.fixed_lag
         if not (isinstance(lag, int) and not isinstance(lag, bool) and (lag == 0 or lag >= 2)):
             raise ValueError(f"fixed_lag must be at least 2 frames (or 0: full smoothing), got {lag!r}")
+        if not (isinstance(self.right_sigma_ratio, (int, float)) and self.right_sigma_ratio >= 1.0):
+            raise ValueError(f"right_sigma_ratio must be a number >= 1, got {self.right_sigma_ratio!r}")
         if self.robust_kernel not in ROBUST_KERNELS:
             raise ValueError(f"robust_kernel must be one of {', '.join(ROBUST_KERNELS)}, got {self.robust_kernel!r}")
         for name in ("robust_k", "relinearize_landmark_angle", "landmark_prior_scale"):

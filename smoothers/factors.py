@@ -12,7 +12,10 @@ Noise models are the EKF's, converted once:
   perturbation ``T = mu exp(dxi^)``, so the reordering is the whole conversion;
 - stereo: the EKF treats ``[uL, vL, uR, vR]`` as iid with sigma ``s``. GTSAM measures ``(uL, uR, v)``;
   with ``v = (vL + vR) / 2`` the information-equivalent model is sigmas ``(s, s, s / sqrt(2))``
-  (vL and vR have identical Jacobians at a rectified prediction).
+  (vL and vR have identical Jacobians at a rectified prediction). A *tracked* sighting (one after the
+  landmark's first) may have ``uR``'s sigma scaled by ``ISAM2Config.right_sigma_ratio`` (1 by default):
+  for trackers that follow each point separately in the right image, whose right tracks drift from
+  the stereo match made at the first sighting (`vislam.smoothers.calibration.select_right_sigma_ratio`).
 """
 
 from __future__ import annotations
@@ -93,10 +96,12 @@ def calibration(camera: StereoCamera) -> gtsam.Cal3_S2Stereo:
 STEREO_SIGMA_RATIOS = np.array([1.0, 1.0, 1.0 / np.sqrt(2.0)])  # (uL, uR, v) sigmas / pixel_sigma (module docstring)
 
 
-def stereo_noise(pixel_sigma: float, robust_k: float | None, kernel: str = "huber") -> gtsam.noiseModel.Base:
-    """Sigmas ``(s, s, s/sqrt(2))`` on ``(uL, uR, v)``; the robust ``kernel`` (`ISAM2Config.robust_kernel`)
-    with threshold ``robust_k`` on the whitened residual, unless ``robust_k`` is None."""
-    base = gtsam.noiseModel.Diagonal.Sigmas(float(pixel_sigma) * STEREO_SIGMA_RATIOS)
+def stereo_noise(pixel_sigma: float, robust_k: float | None, kernel: str = "huber",
+                 right_sigma_ratio: float = 1.0) -> gtsam.noiseModel.Base:
+    """Sigmas ``(s, r s, s/sqrt(2))`` on ``(uL, uR, v)`` (``r``: ``right_sigma_ratio``); the robust
+    ``kernel`` (`ISAM2Config.robust_kernel`) with threshold ``robust_k`` on the whitened residual, unless
+    ``robust_k`` is None."""
+    base = gtsam.noiseModel.Diagonal.Sigmas(float(pixel_sigma) * STEREO_SIGMA_RATIOS * np.array([1.0, right_sigma_ratio, 1.0]))
     if robust_k is None:
         return base
     return gtsam.noiseModel.Robust.Create(ROBUST_KERNELS[kernel].Create(float(robust_k)), base)
@@ -141,20 +146,26 @@ def landmark_priors(k: int, landmark_ids, z: np.ndarray, camera: StereoCamera, p
 
 
 class StereoFactory:
-    """Builds ``GenericStereoFactor3D`` for one camera with one shared noise model."""
+    """Builds ``GenericStereoFactor3D`` for one camera: a landmark's first sighting with the stereo noise
+    model, its tracked sightings with ``uR``'s sigma times ``right_sigma_ratio`` (module docstring)."""
 
-    def __init__(self, camera: StereoCamera, pixel_sigma: float, robust_k: float | None, kernel: str = "huber"):
+    def __init__(self, camera: StereoCamera, pixel_sigma: float, robust_k: float | None, kernel: str = "huber",
+                 right_sigma_ratio: float = 1.0):
         self.K = calibration(camera)
         self.body_P_sensor = pose3(camera.imu_T_cam)
         self.model = stereo_noise(pixel_sigma, robust_k, kernel)
+        self.tracked_model = self.model if right_sigma_ratio == 1.0 else stereo_noise(pixel_sigma, robust_k, kernel, right_sigma_ratio)
 
-    def __call__(self, k: int, landmark_id: int, z: np.ndarray) -> gtsam.GenericStereoFactor3D:
-        return self.of_sightings([k], [landmark_id], z)[0]
+    def __call__(self, k: int, landmark_id: int, z: np.ndarray, tracked: bool = False) -> gtsam.GenericStereoFactor3D:
+        return self.of_sightings([k], [landmark_id], z, [tracked])[0]
 
-    def of_sightings(self, frames, landmark_ids, z: np.ndarray) -> list[gtsam.GenericStereoFactor3D]:
-        """The factors of the sightings ``z`` (n, 4) of ``landmark_ids`` (n) from the poses of ``frames`` (n)."""
-        return [gtsam.GenericStereoFactor3D(point, self.model, X(k), L(lid), self.K, self.body_P_sensor)
-                for k, lid, point in zip(frames, landmark_ids, stereo_points(z))]
+    def of_sightings(self, frames, landmark_ids, z: np.ndarray, tracked=None) -> list[gtsam.GenericStereoFactor3D]:
+        """The factors of the sightings ``z`` (n, 4) of ``landmark_ids`` (n) from the poses of ``frames`` (n);
+        ``tracked`` (n,) bool, or one bool for all, marks sightings after a landmark's first (default: none)."""
+        flags = np.broadcast_to(np.asarray(False if tracked is None else tracked, dtype=bool), (len(landmark_ids),))
+        return [gtsam.GenericStereoFactor3D(point, self.tracked_model if t else self.model, X(k), L(lid), self.K,
+                                            self.body_P_sensor)
+                for k, lid, point, t in zip(frames, landmark_ids, stereo_points(z), flags)]
 
 
 def solve_batch(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, method: str = "lm",

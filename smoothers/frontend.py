@@ -68,7 +68,8 @@ class GraphFrontEnd:
     def __init__(self, camera: StereoCamera, world_T_imu0: np.ndarray, noise: NoiseModel, config: ISAM2Config):
         self.camera, self.noise, self.config = camera, noise, config
         self.world_T_imu0 = np.asarray(world_T_imu0, dtype=float).copy()
-        self.stereo = factors.StereoFactory(camera, noise.pixel_sigma, config.robust_k, config.robust_kernel)
+        self.stereo = factors.StereoFactory(camera, noise.pixel_sigma, config.robust_k, config.robust_kernel,
+                                            config.right_sigma_ratio)
         p = config.reprojection_probability
         self._reprojection_gate = None if p is None else chi2.quantile(p, 4)
         self._initialisation = DelayedInitialisation(camera, noise)
@@ -162,7 +163,7 @@ class GraphFrontEnd:
                     self.stats["gated_reprojection"] += int(np.count_nonzero(far))
                     accept &= ~far
                 accepted = [variables[r] for r in rows[accept]]
-                stereo += zip(accepted, self.stereo.of_sightings([k] * len(accepted), accepted, z[rows[accept]]))
+                stereo += zip(accepted, self.stereo.of_sightings([k] * len(accepted), accepted, z[rows[accept]], tracked=True))
             new = np.array(new_rows, dtype=np.int64)
             if new.size:
                 ready = self._initialisation.ready(ids[new], z[new], k)

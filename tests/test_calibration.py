@@ -90,7 +90,8 @@ def test_calibration_recovers_the_noise_of_synthetic_drives(seed):
     """Each fitted variance within 4 standard errors of the truth: a variance estimated with redundancy
     ``r`` has a relative standard error ``sqrt(2 / r)`` (chi-square with r dof); 4 of them keep the 21
     checks (3 seeds x 7 components) from a false alarm with probability > 99.9%. The bias within 4
-    standard errors of a mean, ``sqrt(q / (tau r))`` per second."""
+    standard errors of a mean, ``sqrt(q / (tau r))`` per second, on every axis but the forward speed's,
+    which the fit leaves at its starting value (0; `test_the_forward_speeds_bias_is_left_to_the_scale_it_cannot_be_told_from`)."""
     cfg = synthetic.preset("default", seed=seed, frames=1000, landmarks_per_m=0.5, velocity_noise_density=DENSITY,
                            velocity_bias=BIAS)
     cal = calibrate([synthetic.generate(cfg)], NoiseModel(), CalibrationConfig())
@@ -103,7 +104,9 @@ def test_calibration_recovers_the_noise_of_synthetic_drives(seed):
     assert np.all(np.abs(q / true_q - 1) < 4 * np.sqrt(2 / r)), (q / true_q, r)
     assert abs(cal.noise.pixel_sigma - 1.0) < 4 * np.sqrt(1 / (2 * cal.redundancy["pixel"]))
     tau = 1.0 / cfg.rate_hz
-    np.testing.assert_array_less(np.abs(np.array(cal.noise.velocity_bias) - BIAS), 4 * np.sqrt(true_q / (tau * r)))
+    fitted = np.array(cal.noise.velocity_bias)
+    assert fitted[0] == 0.0
+    np.testing.assert_array_less(np.abs(fitted - BIAS)[1:], 4 * np.sqrt(true_q / (tau * r))[1:])
     # Gaussian pixels: Huber's asymptotic variance ~1.00 against Geman-McClure's ~1.17
     assert cal.robust_kernel == "huber", cal.kernel_variance
 
@@ -265,3 +268,91 @@ def test_the_fit_judges_kernels_at_the_smoothers_robust_threshold():
     assert bench_calibrate.settings(cfg).huber_k == cfg.isam2.robust_k
     wider = dataclasses.replace(cfg, isam2=dataclasses.replace(cfg.isam2, robust_k=4.0))
     assert bench_calibrate.settings(wider).huber_k == 4.0
+
+
+def drifting_right_tracks(ds, step_px, seed):
+    """A tracker that follows each point separately in the right image (the upstream KLT): after a
+    track's first sighting, where the stereo match is made, its right-image point drifts along the
+    epipolar line (uR) by a random walk of ``step_px`` per sighting. (On the upstream drives |vL - vR|
+    grows by only ~0.1 px over 20 sightings, so a drift there is along the line, where the rectified
+    geometry does not show it.)"""
+    from dataclasses import replace
+
+    rng = np.random.default_rng(seed)
+    obs = ds.observations
+    pixels = obs.pixels.copy()
+    order = np.lexsort((obs.frames_of_rows(), obs.landmark_ids))
+    steps = rng.normal(0.0, step_px, (order.size, 1))
+    first = np.r_[True, obs.landmark_ids[order][1:] != obs.landmark_ids[order][:-1]]
+    steps[first] = 0.0
+    walk = np.cumsum(steps, axis=0)
+    starts = np.maximum.accumulate(np.where(first, np.arange(order.size), 0))
+    walk = walk - walk[starts]  # each track's walk starts at 0 at its first sighting
+    pixels[order, 2] += walk[:, 0]
+    return replace(ds, observations=replace(obs, pixels=pixels))
+
+
+@pytest.mark.parametrize("seed", [0] + [pytest.param(seed, marks=pytest.mark.slow) for seed in (1, 2)])
+def test_the_right_image_keeps_its_weight_where_it_is_matched_in_every_frame_and_loses_it_where_it_drifts(seed):
+    """The generator matches both images in every frame (iid pixel noise): the vision-only motion is best
+    with the right image at full weight, and the one-standard-error rule keeps 1. A right track that
+    drifts along the epipolar line by 1 px per sighting makes the later sightings' uR worth less: a
+    larger ratio. (At 0.3 px per sighting the full weight still measures motion best on this drive.)"""
+    from vislam.smoothers.calibration import select_right_sigma_ratio
+
+    drive = synthetic.generate(synthetic.preset("small", seed=seed))
+    matched = select_right_sigma_ratio([drive])
+    assert matched.ratio == 1.0 and matched.steps >= 100, matched
+    drifting = select_right_sigma_ratio([drifting_right_tracks(drive, 1.0, seed)])
+    assert drifting.ratio > 1.0, drifting
+
+
+def test_tracked_sightings_weigh_the_right_image_by_the_ratio():
+    from vislam.core.datasets import synthetic as gen
+    from vislam.smoothers import factors
+
+    camera = gen.generate(gen.preset("small")).camera
+    factory = factors.StereoFactory(camera, 0.5, robust_k=None, right_sigma_ratio=4.0)
+    z = np.array([[600.0, 170.0, 580.0, 170.0]])
+    first, later = factory.of_sightings([0], [3], z, tracked=False)[0], factory.of_sightings([1], [3], z, tracked=True)[0]
+    assert np.allclose(first.noiseModel().sigmas(), 0.5 * np.array([1.0, 1.0, 2**-0.5]))
+    assert np.allclose(later.noiseModel().sigmas(), 0.5 * np.array([1.0, 4.0, 2**-0.5]))
+
+
+def test_the_smoother_weighs_every_sighting_after_a_landmarks_first_as_tracked():
+    """On the small drive with ratio 4: of the stereo factors, exactly one per landmark variable (its
+    first sighting) has the plain model; the others have uR's sigma four times the pixel sigma."""
+    from vislam.core.datasets import synthetic as gen
+    from vislam.core.estimation import frames
+    from vislam.smoothers.config import ISAM2Config
+    from vislam.smoothers.isam2 import ISAM2Smoother
+
+    drive = gen.generate(gen.preset("small"))
+    smoother = ISAM2Smoother(drive.camera, drive.initial_world_T_imu, NoiseModel(), ISAM2Config(right_sigma_ratio=4.0, fixed_lag=0))
+    for frame in frames(drive):
+        smoother.process(frame)
+    stereo = [f for f in smoother._ledger.factors() if isinstance(f, gtsam.GenericStereoFactor3D)]  # the ISAM2 object's
+    sigmas = [f.noiseModel().noise().sigmas()[1] for f in stereo]
+    ratio = np.array(sigmas) / NoiseModel().pixel_sigma
+    assert set(np.round(ratio, 9)) == {1.0, 4.0}
+    assert np.count_nonzero(np.isclose(ratio, 1.0)) == smoother.stats["landmarks_added"]
+
+
+@pytest.mark.parametrize("seed", [0] + [pytest.param(seed, marks=pytest.mark.slow) for seed in (1, 2)])
+def test_the_forward_speeds_bias_is_left_to_the_scale_it_cannot_be_told_from(seed):
+    """A drive with no velocity bias but a baseline 2% longer than the camera model's (a stereo depth
+    scale error): fitting the forward speed's bias too, the fit explains the scale as a bias of about
+    2% of the speed (the residuals are the same); the default leaves it at 0 and the other axes near 0."""
+    import dataclasses as dc
+
+    from vislam.core.camera import StereoCamera
+
+    drive = synthetic.generate(synthetic.preset("small", seed=seed))
+    cam = drive.camera
+    long_baseline = dc.replace(drive, camera=StereoCamera(cam.fsu, cam.fsv, cam.cu, cam.cv, cam.baseline * 1.02, cam.cam_T_imu))
+    speed = float(np.median(drive.velocities[:, 0]))
+    every = calibrate([long_baseline], NoiseModel(), CalibrationConfig(velocity_bias_axes=(True,) * 6, fit_right_sigma_ratio=False))
+    assert abs(every.noise.velocity_bias[0] + 0.02 * speed) < 0.01 * speed, (every.noise.velocity_bias, speed)
+    default = calibrate([long_baseline], NoiseModel(), CalibrationConfig(fit_right_sigma_ratio=False))
+    assert default.noise.velocity_bias[0] == 0.0
+    assert np.all(np.abs(default.noise.velocity_bias[1:3]) < 0.005 * speed)
