@@ -9,6 +9,7 @@
   the IMU frame at frame 0 (``gt_0^-1 gt_k``), the world of the estimates.
 
 Truth is for scoring only: `attach` stores it beside the data, and no estimator reads it.
+`trajectory` reads another program's estimate, a TUM file matched to the frames in the same way.
 """
 
 from __future__ import annotations
@@ -33,12 +34,12 @@ def beside(path: Path) -> Path | None:
     return candidate if candidate.is_file() else None
 
 
-def _numbers(path: Path) -> np.ndarray:
+def _numbers(path: Path, what: str = "truth file") -> np.ndarray:
     """The rows of a whitespace-separated numeric file (``#`` comments and blank lines skipped)."""
     try:
         text = path.read_text()
     except FileNotFoundError:
-        raise DatasetError(f"truth file not found: {path}") from None
+        raise DatasetError(f"{what} not found: {path}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise DatasetError(f"{path.name}: not a readable text file ({exc.__class__.__name__})") from None
     rows, width = [], None
@@ -82,6 +83,13 @@ def _kitti(path: Path, rows: np.ndarray, dataset: Dataset) -> tuple[np.ndarray, 
 
 
 def _tum(path: Path, rows: np.ndarray, dataset: Dataset) -> tuple[np.ndarray, np.ndarray]:
+    """The frames a TUM file covers and its poses there, re-expressed in the IMU at frame 0 when it covers it."""
+    frames, poses = _tum_matched(path, rows, dataset)
+    return frames, se3.inverse(poses[0]) @ poses if frames[0] == 0 else poses
+
+
+def _tum_matched(path: Path, rows: np.ndarray, dataset: Dataset) -> tuple[np.ndarray, np.ndarray]:
+    """The frames (n,) the rows of a TUM file match by timestamp (within ``MAX_DT_S``) and their poses (n, 4, 4)."""
     t = rows[:, 0]
     if np.any(np.diff(t) <= 0):
         k = int(np.flatnonzero(np.diff(t) <= 0)[0]) + 1
@@ -97,7 +105,7 @@ def _tum(path: Path, rows: np.ndarray, dataset: Dataset) -> tuple[np.ndarray, np
     matched = np.abs(stamps[nearest] - t) <= MAX_DT_S
     if not np.any(matched):
         raise DatasetError(f"{path.name}: no timestamp lies within {MAX_DT_S} s of a frame "
-                           f"(truth {t[0]:.3f}-{t[-1]:.3f} s, data {stamps[0]:.3f}-{stamps[-1]:.3f} s)")
+                           f"(file {t[0]:.3f}-{t[-1]:.3f} s, data {stamps[0]:.3f}-{stamps[-1]:.3f} s)")
     frames = nearest[matched]
     if np.any(np.diff(frames) == 0):
         raise DatasetError(f"{path.name}: two poses match one frame (closer than the frames' spacing)")
@@ -105,8 +113,6 @@ def _tum(path: Path, rows: np.ndarray, dataset: Dataset) -> tuple[np.ndarray, np
     poses = np.tile(np.eye(4), (len(frames), 1, 1))
     poses[:, :3, :3] = se3.matrix_from_quat_wxyz(q_wxyz)
     poses[:, :3, 3] = rows[matched, 1:4]
-    if frames[0] == 0:
-        poses = se3.inverse(poses[0]) @ poses
     return frames, poses
 
 
@@ -119,3 +125,17 @@ def attach(dataset: Dataset, path: Path) -> Dataset:
     frames, poses = (_kitti if rows.shape[1] == 12 else _tum)(path, rows, dataset)
     return replace(dataset, gt_world_T_imu=poses, gt_frames=frames, gt_kind="ground truth",
                    gt_source=f"{kind} ({path.name})", start_world_T_imu=None)
+
+
+def trajectory(path: Path, dataset: Dataset) -> tuple[np.ndarray, np.ndarray]:
+    """The frames (n,) that the TUM trajectory ``path`` (``world_T_imu`` of another program) covers and
+    its poses there (n, 4, 4), matched by timestamp as truth is. When it covers frame 0 it is anchored
+    there at the estimates' first pose, ``initial_world_T_imu @ T_0^-1 @ T``."""
+    path = Path(path)
+    rows = _numbers(path, "trajectory file")
+    if rows.shape[1] != 8:
+        raise DatasetError(f"{path.name}: {rows.shape[1]} numbers per line; a TUM trajectory has 8 (t tx ty tz qx qy qz qw)")
+    frames, poses = _tum_matched(path, rows, dataset)
+    if frames[0] == 0:
+        poses = dataset.initial_world_T_imu @ se3.inverse(poses[0]) @ poses
+    return frames, poses
