@@ -32,28 +32,30 @@ def trajectories_top_down(ax, poses: dict[str, np.ndarray], landmarks: dict[str,
     ax.legend(fontsize=7, markerscale=6, loc="best")
 
 
-def error_vs_distance(ax, ref: np.ndarray, poses: dict[str, np.ndarray], ref_label: str) -> None:
-    """Position error after 4-DoF alignment against travelled distance."""
+def error_vs_distance(ax, ref: np.ndarray, curves: dict[str, tuple[np.ndarray, np.ndarray]], ref_label: str) -> None:
+    """Position error after 4-DoF alignment against travelled distance along ``ref``; ``curves``: name ->
+    (the rows of ``ref`` a trajectory covers, its poses there)."""
     dist = metrics.travelled(ref)
-    for name, T in poses.items():
-        e = np.linalg.norm(metrics.aligned(T, ref, "4dof")[:, :3, 3] - ref[:, :3, 3], axis=1)
-        ax.plot(dist, e, color=COLOURS.get(name, None), label=name)
+    for name, (rows, T) in curves.items():
+        e = np.linalg.norm(metrics.aligned(T, ref[rows], "4dof")[:, :3, 3] - ref[rows, :3, 3], axis=1)
+        ax.plot(dist[rows], e, color=COLOURS.get(name, None), label=name)
     ax.set_xlabel("travelled distance [m]")
     ax.set_ylabel("position error [m]")
     ax.set_title(f"Position error vs {ref_label} (4-DoF aligned)")
     ax.legend(fontsize=8)
 
 
-def envelope(axes, t: np.ndarray, ekf: np.ndarray, cov: np.ndarray, smoother: np.ndarray) -> None:
-    """EKF-minus-smoother error ``log(T_sm^-1 T_ekf)`` per component against the EKF's 3-sigma."""
+def envelope(axes, t: np.ndarray, ekf: np.ndarray, cov: np.ndarray, smoother: np.ndarray, name: str) -> None:
+    """EKF-minus-smoother error ``log(T_sm^-1 T_ekf)`` per component against the EKF's 3-sigma; ``name``
+    labels the EKF (or the estimate in its place)."""
     e = se3.log(se3.inverse(smoother) @ ekf)
     sig = 3.0 * np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0))
     labels = ["x [m]", "y [m]", "z [m]", "roll [rad]", "pitch [rad]", "yaw [rad]"]
     for ax, i in zip(axes, (0, 1, 2, 5)):
-        ax.fill_between(t, -sig[:, i], sig[:, i], color="tab:blue", alpha=0.2, label="EKF ±3σ")
-        ax.plot(t, e[:, i], color="tab:red", lw=1, label="EKF − iSAM2 online")
+        ax.fill_between(t, -sig[:, i], sig[:, i], color="tab:blue", alpha=0.2, label=f"{name} ±3σ")
+        ax.plot(t, e[:, i], color="tab:red", lw=1, label=f"{name} − iSAM2 online")
         ax.set_ylabel(labels[i])
-    axes[0].set_title("EKF 3σ envelope vs EKF−smoother difference (body frame)")
+    axes[0].set_title(f"{name} 3σ envelope vs {name}−smoother difference (body frame)")
     axes[0].legend(fontsize=7, loc="upper left")
     axes[-1].set_xlabel("time [s]")
 
@@ -72,7 +74,7 @@ def runtime(ax_frame, ax_cum, t: np.ndarray, seconds: dict[str, np.ndarray]) -> 
     ax_cum.legend(fontsize=8)
 
 
-def landmark_histogram(ax, distances: np.ndarray) -> None:
+def landmark_histogram(ax, distances: np.ndarray, name: str) -> None:
     d = distances[distances > 0]
     if d.size:
         bins = np.logspace(np.log10(max(d.min(), 1e-4)), np.log10(d.max() * 1.01), 40)
@@ -80,19 +82,19 @@ def landmark_histogram(ax, distances: np.ndarray) -> None:
         ax.set_xscale("log")
         ax.axvline(np.median(d), color="k", ls="--", label=f"median {np.median(d):.3g} m")
         ax.legend(fontsize=8)
-    ax.set_xlabel("|m_EKF − m_iSAM2| [m]")
+    ax.set_xlabel(f"|m_{name} − m_iSAM2| [m]")
     ax.set_ylabel("landmarks")
-    ax.set_title("Landmark difference, EKF vs iSAM2 (common ids)")
+    ax.set_title(f"Landmark difference, {name} vs iSAM2 (common ids)")
 
 
-def d2_over_time(ax, t: np.ndarray, d2: np.ndarray, lower: float, upper: float, dof: int) -> None:
-    ax.semilogy(t, np.maximum(d2, 1e-6), color="tab:blue", lw=0.8, label="d² EKF vs iSAM2 online")
+def d2_over_time(ax, t: np.ndarray, d2: np.ndarray, lower: float, upper: float, dof: int, name: str) -> None:
+    ax.semilogy(t, np.maximum(d2, 1e-6), color="tab:blue", lw=0.8, label=f"d² {name} vs iSAM2 online")
     ax.axhline(lower, color="k", ls=":", label=f"χ²({dof}) 2.5%/97.5%")
     ax.axhline(upper, color="k", ls=":")
     ax.axhline(dof, color="tab:green", ls="--", lw=1, label=f"expected {dof}")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("d²")
-    ax.set_title("Pose d² of the EKF against the smoother's online estimate")
+    ax.set_title(f"Pose d² of the {name} against the smoother's online estimate")
     ax.legend(fontsize=8)
 
 

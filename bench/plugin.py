@@ -34,10 +34,13 @@ class EstimatorFailed(Exception):
         super().__init__(label, frame, error)
         self.label, self.frame, self.error = label, frame, error
 
+    @property
+    def where(self) -> str:
+        return "while it was built" if self.frame == -1 else "in result()" if self.frame is None else f"at frame {self.frame}"
+
     def __str__(self) -> str:
-        where = "while it was built" if self.frame == -1 else "in result()" if self.frame is None else f"at frame {self.frame}"
         kind, _, text = self.error.partition(": ")
-        return f"estimator {self.label} raised {kind} {where}: {text}"
+        return f"estimator {self.label} raised {kind} {self.where}: {text}"
 
 
 def describe(error: BaseException) -> str:

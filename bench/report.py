@@ -7,6 +7,7 @@ import html
 from pathlib import Path
 
 from vislam.bench import provenance
+from vislam.bench.plugin import EstimatorFailed
 
 
 def _f(value, digits=3) -> str:
@@ -34,6 +35,13 @@ def _armse(m: dict) -> str:
     return "—" if m.get("armse_m") is None else f"{_f(m['armse_m'])} ({m['armse_frames']})"
 
 
+def _label(b: str, m: dict) -> str:
+    """A row's name: the backend, with where a user's estimator failed, or the file a --compare row read."""
+    if m.get("failed"):
+        return f"{b} (failed {EstimatorFailed(b, **m['failed']).where})"
+    return f"{b} ({Path(m['file']).name})" if m.get("file") else b
+
+
 def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:
     """(title, header, rows) of the report's tables."""
     overview, backends, comp, growth = [], [], [], []
@@ -42,16 +50,17 @@ def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:
                          _f(d["duration_s"]), d["ground_truth"] or "none", _f(d.get("feature_stride", 1)),
                          _repaired(d)])
         for b, m in d["backends"].items():
-            backends.append([name, b, _f(m["ate_m"]), _f(m["ate_se3_m"]), _f(m.get("ate_smoothed_m")), _armse(m), _f(m["rpe_m"]),
-                             _f(m.get("nees_mean")), _f(m.get("nis_per_dof")), _f(m["runtime_s"]), _f(m["frame_ms"]["median"]), _f(m["frame_ms"]["p95"]),
-                             _f(m["frame_ms"]["max"]), _f(m["real_time_factor"]), _f(m["peak_rss_mb"], 4),
-                             _f(m["landmarks"])])
-            g = m.get("scaling", {})
-            growth.append([name, b, _f(g.get("frame_ms_first_tenth")), _f(g.get("frame_ms_last_tenth")),
-                           _f(g.get("time_growth")), _f(g.get("rss_mb_first_tenth"), 4), _f(g.get("rss_mb_last_tenth"), 4)])
+            ms = m.get("frame_ms") or {}  # none for a --compare trajectory, or an estimator that failed at once
+            backends.append([name, _label(b, m), _f(m["ate_m"]), _f(m["ate_se3_m"]), _f(m.get("ate_smoothed_m")), _armse(m),
+                             _f(m["rpe_m"]), _f(m.get("nees_mean")), _f(m.get("nis_per_dof")), _f(m["runtime_s"]),
+                             _f(ms.get("median")), _f(ms.get("p95")), _f(ms.get("max")), _f(m["real_time_factor"]),
+                             _f(m["peak_rss_mb"], 4), _f(m["landmarks"])])
+            if g := m.get("scaling"):
+                growth.append([name, b, _f(g.get("frame_ms_first_tenth")), _f(g.get("frame_ms_last_tenth")),
+                               _f(g.get("time_growth")), _f(g.get("rss_mb_first_tenth"), 4), _f(g.get("rss_mb_last_tenth"), 4)])
         c = d["comparison"]
-        comp.append([name, _f(c["traj_rmse_m"]), _f(c["traj_max_m"]), _f(c["d2_median"]), _f(c["d2_p95"]),
-                     _f(c["landmark_median_m"]), _percent(c["landmark_within_3sigma"]), _f(c["common_landmarks"])])
+        comp.append([name, c.get("estimator", "ekf"), _f(c["traj_rmse_m"]), _f(c["traj_max_m"]), _f(c["d2_median"]),
+                     _f(c["d2_p95"]), _f(c["landmark_median_m"]), _percent(c["landmark_within_3sigma"]), _f(c["common_landmarks"])])
     tabs = [
         ("Datasets", ["dataset", "release", "frames", "landmarks", "observations", "duration [s]", "truth",
                       "feature stride", "repeated frames"], overview),
@@ -62,8 +71,8 @@ def tables(summary: dict) -> list[tuple[str, list[str], list[list[str]]]]:
         ("Scaling: first against last tenth of the drive", ["dataset", "backend", "ms/frame, first tenth",
                                                              "ms/frame, last tenth", "growth ×", "RSS first tenth [MB]",
                                                              "RSS last tenth [MB]"], growth),
-        ("EKF vs iSAM2 (online)", ["dataset", "traj RMSE [m]", "traj max [m]", "pose d² median", "pose d² p95",
-                                   "landmark median [m]", "landmarks d²≤9", "common landmarks"], comp),
+        ("EKF (or your estimator) vs iSAM2 (online)", ["dataset", "compared", "traj RMSE [m]", "traj max [m]", "pose d² median",
+                                                       "pose d² p95", "landmark median [m]", "landmarks d²≤9", "common landmarks"], comp),
     ]
     fitted = [[name, " ".join(f"{v:.3g}" for v in c["process_noise"]), f"{c['pixel_sigma']:.3g}",
                " ".join(f"{v:.3g}" for v in c["velocity_bias"]),
@@ -86,8 +95,8 @@ NOTES = [
     "ATE: translation RMSE after position+yaw (4-DoF) or SE(3) alignment, of each pose right after its own "
     "frame (online); 'ATE smoothed' is iSAM2's final trajectory (4-DoF). RPE: translation RMSE over "
     "segments of a tenth of the path. Against a *reference* (kitti00-vo's VO poses) they measure agreement, not accuracy.",
-    "ekf is the EKF as configured (compared with iSAM2 below); ekf_invariant (or ekf_standard) the other "
-    "linearisation beside it. NEES: mean pose d² against the truth (6 expected); NIS/dof: the EKF's innovations "
+    "ekf is the EKF as configured (compared with iSAM2 below unless --estimator ran your class to the end, which "
+    "is then compared in its place); ekf_invariant (or ekf_standard) the other linearisation beside it. NEES: mean pose d² against the truth (6 expected); NIS/dof: the EKF's innovations "
     "against their covariance over the drive (1 expected).",
     "EKF vs iSAM2: d² = e^T P_ekf^-1 e per pose, e = log(T_isam2^-1 T_ekf), with iSAM2's online estimate "
     "(each pose right after its own frame). For a consistent EKF against an efficient smoother on the same data, d² lies "
@@ -95,6 +104,16 @@ NOTES = [
     "Landmarks: d² with the EKF's 3×3 covariance, below χ²(3): d² ≤ 9 for at least 97.1%.",
     "Runtime per frame is wall time of one `process` call (perf_counter); peak RSS is that of the backend's own process.",
 ]
+COMPARED_NOTE = ("A row named with a file is a trajectory read with --compare (TUM, world_T_imu, matched by timestamp, "
+                 "started at the estimates' first pose when it covers frame 0), scored on the frames it covers; it has no runtime.")
+FAILED_NOTE = ("A row marked failed is your estimator's: it raised, so it is not scored; the frames it processed are in "
+               "its files and the error in metrics.json.")
+
+
+def notes(summary: dict) -> list[str]:
+    rows = [m for d in summary["datasets"].values() for m in d["backends"].values()]
+    return (NOTES + [COMPARED_NOTE] * any(m.get("file") for m in rows) + [FAILED_NOTE] * any(m.get("failed") for m in rows)
+            + [robust_note(summary.get("config", {}), bool(summary.get("calibrated")))])
 
 
 def robust_note(config: dict, calibrated: bool = False) -> str:
@@ -137,7 +156,7 @@ def markdown(summary: dict, figures: dict[str, list[tuple[str, str]]]) -> str:
         lines += [f"## {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
         lines += ["| " + " | ".join(r) + " |" for r in rows]
         lines.append("")
-    lines += ["## Notes", ""] + [f"- {n}" for n in NOTES + [robust_note(summary.get("config", {}), bool(summary.get("calibrated")))]] + [""]
+    lines += ["## Notes", ""] + [f"- {n}" for n in notes(summary)] + [""]
     for name, figs in figures.items():
         lines += [f"## {name}", ""]
         for fname, caption in figs:
@@ -157,8 +176,7 @@ def _html(summary: dict, figures: dict[str, list[tuple[str, str]]], folder: Path
         parts.append(f"<h2>{esc(title)}</h2><table><tr>" + "".join(f"<th>{esc(h)}</th>" for h in header) + "</tr>")
         parts += ["<tr>" + "".join(f"<td>{esc(c)}</td>" for c in r) + "</tr>" for r in rows]
         parts.append("</table>")
-    notes = NOTES + [robust_note(summary.get("config", {}), bool(summary.get("calibrated")))]
-    parts.append("<h2>Notes</h2><ul>" + "".join(f"<li>{esc(n)}</li>" for n in notes) + "</ul>")
+    parts.append("<h2>Notes</h2><ul>" + "".join(f"<li>{esc(n)}</li>" for n in notes(summary)) + "</ul>")
     for name, figs in figures.items():
         parts.append(f"<h2>{esc(name)}</h2>")
         for fname, caption in figs:
