@@ -6,9 +6,11 @@ import argparse
 import dataclasses
 import logging
 import os
+import re
 import sys
 from pathlib import Path
 
+from vislam.bench.plugin import EstimatorFailed
 from vislam.core.datasets import BUILTINS, GENERATED, LAYOUTS
 from vislam.core.errors import UsageError, VislamError
 from vislam.filters.ekf import LINEARISATIONS
@@ -43,6 +45,18 @@ def _selection(parser: argparse.ArgumentParser) -> None:
                         help="repair the frames the feature tracker repeated (vislam datasets --check counts them): "
                              "drop the copied rows and split each track through them into landmarks of their own")
     _truth(parser)
+
+
+def _estimator(parser, what: str) -> None:
+    parser.add_argument("--estimator", default=None, metavar="MODULE:CLASS",
+                        help=f"your own vislam.Estimator (MODULE:CLASS or path/to/file.py:CLASS), {what}")
+
+
+def compare_file(text: str) -> tuple[str, Path]:
+    label, sep, path = text.partition("=")
+    if not sep or not re.fullmatch(r"[\w.+-]+", label) or not path:
+        raise argparse.ArgumentTypeError(f"expected LABEL=FILE (a label of letters, digits, _ . + -), got {text!r}")
+    return label, Path(path)
 
 
 def _truth(parser: argparse.ArgumentParser) -> None:
@@ -90,7 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="run one backend and write its trajectory, landmarks and run summary")
     p.add_argument("data", metavar="DATA", help="a dataset file or a built-in name")
-    p.add_argument("--backend", required=True, choices=BACKENDS)
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--backend", choices=BACKENDS)
+    _estimator(which, "run in place of a backend")
     p.add_argument("--mode", default="slam", choices=["slam", "mapping", "deadreckon"], help="EKF mode (sets ekf.mode)")
     p.add_argument("--marginals", action="store_true",
                    help="isam2/batch: landmark marginal covariances in the CSV (100+ ms per landmark)")
@@ -104,6 +120,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=positive_int, default=1, metavar="N", help="runs in N parallel processes")
     p.add_argument("--calibrate", action="store_true",
                    help="fit the [noise] section (and iSAM2's kernel) of each dataset from its own data first (as vislam calibrate)")
+    _estimator(p, "run beside the backends and compared with iSAM2 in place of vislam's EKF")
+    p.add_argument("--compare", type=compare_file, action="append", default=[], metavar="LABEL=FILE",
+                   help="another program's trajectory of the one DATA (TUM, world_T_imu, matched by timestamp), "
+                        "scored as the backends under LABEL; repeatable")
     _config(p)
     _selection(p)
 
@@ -120,7 +140,10 @@ def build_parser() -> argparse.ArgumentParser:
                                            "the Monte Carlo NEES over seeds of the synthetic generator")
     p.add_argument("data", nargs="?", default="synthetic", metavar="DATA",
                    help="a dataset file or built-in name (default synthetic); with --runs, synthetic or synthetic-small")
-    p.add_argument("--runs", type=positive_int, default=None, metavar="N", help="Monte Carlo over N seeds (every linearisation)")
+    p.add_argument("--runs", type=positive_int, default=None, metavar="N",
+                   help="Monte Carlo over N seeds (every linearisation, or the one of --linearisation); exit 1 when a mean ANEES "
+                        "lies outside its bounds")
+    _estimator(p, "checked in place of vislam's EKF (with --runs too)")
     _workers(p, "Monte Carlo's seeds")
     p.add_argument("--landmark-range", type=float, default=None, metavar="M",
                    help="landmarks are seen up to M m (default 60, the built-in drive's)")
@@ -216,17 +239,23 @@ def cmd_dump_config(args) -> int:
 def cmd_run(args) -> int:
     import numpy as np
 
-    from vislam.bench import metrics, runner
+    from vislam.bench import metrics, plugin, runner
 
+    estimator = None if args.estimator is None else plugin.load(args.estimator)
     cfg = run_config(args)
     cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, mode=args.mode))
     dataset = runner.load_selected(args.data, selection(args))
     marginal_ids = None
     if args.marginals and args.backend in ("isam2", "batch"):
         marginal_ids = np.unique(dataset.observations.landmark_ids)
-    result = runner.run(dataset, args.backend, cfg, marginal_ids=marginal_ids)
+    result = runner.run(dataset, args.backend or "plugin", cfg, marginal_ids=marginal_ids, estimator=estimator)
     runner.write(args.out, dataset, result, cfg)
-    print(f"{args.backend} on {dataset.name}: {dataset.num_frames} frames in {result.runtime_s:.2f} s "
+    if result.failed:
+        k = result.failed["frame"]
+        print(f"vislam: error: {EstimatorFailed(result.label, **result.failed)} (what it returned for frames 0-{k - 1} "
+              f"is in {args.out})", file=sys.stderr)
+        return 1
+    print(f"{result.label} on {dataset.name}: {dataset.num_frames} frames in {result.runtime_s:.2f} s "
           f"(median {runner.frame_ms(result.frame_seconds)['median']:.2f} ms/frame), results in {args.out}")
     if dataset.gt_world_T_imu is not None:
         scores = metrics.truth_metrics(dataset, result.estimate)
@@ -239,20 +268,29 @@ def cmd_run(args) -> int:
 def cmd_bench(args) -> int:
     from vislam.bench import harness, report, runner
 
-    if args.truth is not None and len(args.data) != 1:
-        raise UsageError("--truth names the truth of one dataset: give exactly one DATA with it")
+    for flag, given in (("--truth", args.truth is not None), ("--compare", bool(args.compare))):
+        if given and len(args.data) != 1:
+            raise UsageError(f"{flag} names a file of one dataset: give exactly one DATA with it")
+    compare = dict(args.compare)
+    if len(compare) != len(args.compare):
+        raise UsageError("--compare: each LABEL once")
     if args.data:
         loaded = [runner.load_selected(spec, selection(args)) for spec in args.data]
     else:
         loaded = harness.default_datasets(selection(args))
     out = args.out or harness.default_out()
-    summary = harness.bench(loaded, run_config(args), out, args.jobs, args.calibrate, args.preset, args.argv)
+    summary = harness.bench(loaded, run_config(args), out, args.jobs, args.calibrate, args.preset, args.argv,
+                            args.estimator, compare)
     if args.out is None:
         harness.link_latest(out)
     print(report.console_table(summary))
     print(f"report: {out / 'report.html'}\n")
     print(report.scoreboard_text(summary))
-    return 0
+    failed = [(name, EstimatorFailed(label, **m["failed"])) for name, d in summary["datasets"].items()
+              for label, m in d["backends"].items() if m.get("failed")]
+    for name, failure in failed:
+        print(f"vislam: error: {failure} (on {name}; the bench in {out} has its row marked failed)", file=sys.stderr)
+    return 1 if failed else 0
 
 
 def cmd_calibrate(args) -> int:
@@ -271,15 +309,17 @@ def cmd_calibrate(args) -> int:
 
 def check_one(args) -> int:
     """`vislam consistency DATA`: exit 0 when every check passes, 1 when one fails."""
-    from vislam.bench import consistency, runner
+    from vislam.bench import consistency, plugin, runner
     from vislam.bench.files import StagedDir
 
+    estimator = None if args.estimator is None else plugin.load(args.estimator)
     cfg = run_config(args)
     dataset = runner.load_selected(args.data, selection(args))
-    report, ekf, smoother = consistency.check(dataset, cfg)
+    report, ekf, smoother = consistency.check(dataset, cfg, estimator)
+    label = None if estimator is None else plugin.label(estimator)
     with StagedDir(args.out) as stage:
-        consistency.write_check(stage, dataset.name, report, ekf, smoother, cfg)
-    print(f"{cfg.ekf.linearisation} EKF vs iSAM2 on {dataset.name}: {report}")
+        consistency.write_check(stage, dataset.name, report, ekf, smoother, cfg, label)
+    print(f"{label or f'{cfg.ekf.linearisation} EKF'} vs iSAM2 on {dataset.name}: {report}")
     print(f"report: {args.out / 'report.html'}")
     return 0 if report.passed else 1
 
@@ -288,15 +328,16 @@ def cmd_consistency(args) -> int:
     from vislam.bench import consistency
     from vislam.bench.files import StagedDir
 
-    single = {"--linearisation": args.linearisation is not None, "--truth": args.truth is not None,
-              "--feature-stride": args.feature_stride != 1, "--max-frames": args.max_frames is not None,
-              "--frame-range": args.frame_range is not None}
+    single = {"--truth": args.truth is not None, "--feature-stride": args.feature_stride != 1,
+              "--max-frames": args.max_frames is not None, "--frame-range": args.frame_range is not None}
     monte_carlo = {"--jobs": args.jobs != 1, "--scheduler": args.scheduler is not None,
                    "--landmark-range": args.landmark_range is not None}
     unused = [flag for flag, given in (monte_carlo if args.runs is None else single).items() if given]
     if unused:
         raise UsageError(f"{', '.join(unused)}: " + ("only with --runs (the Monte Carlo)" if args.runs is None
-                                                       else "not with --runs (the Monte Carlo runs every linearisation)"))
+                                                       else "not with --runs (the Monte Carlo draws the generator's drives)"))
+    if args.estimator is not None and args.linearisation is not None:
+        raise UsageError("--linearisation picks vislam's EKF, which --estimator replaces: give one of them")
     if args.runs is None:
         return check_one(args)
     if args.data not in GENERATED:
@@ -309,8 +350,9 @@ def cmd_consistency(args) -> int:
     from vislam.core.datasets import synthetic
 
     frames = synthetic.PRESETS[GENERATED[args.data]].frames
-    mc = consistency.monte_carlo(cfg, args.runs, args.jobs, frames, consistency.VARIANTS, args.landmark_range,
-                                 args.scheduler)
+    variants = consistency.VARIANTS if args.linearisation is None else (args.linearisation,)
+    mc = consistency.monte_carlo(cfg, args.runs, args.jobs, frames, variants, args.landmark_range,
+                                 args.scheduler, estimator=args.estimator)
     with StagedDir(args.out) as stage:
         consistency.write_report(stage, mc, cfg)
     lo, hi = mc["bounds"]
@@ -319,7 +361,7 @@ def cmd_consistency(args) -> int:
               f"{s['mean_bounds'][1]:.2f}]: {consistency.verdict(s)}), within one instant's bounds [{lo:.2f}, {hi:.2f}] "
               f"{100 * s['fraction_in_bounds']:.0f}% of the time")
     print(f"report: {args.out / 'report.html'}")
-    return 0
+    return 0 if all(s["passed"] for s in mc["summary"].values()) else 1
 
 
 def cmd_sweep(args) -> int:
@@ -337,7 +379,8 @@ COMMANDS = {"datasets": cmd_datasets, "synth": cmd_synth, "dump-config": cmd_dum
 
 
 def main(argv: list[str] | None = None) -> int:
-    """The exit code of one command: 0 done, 1 a check or fit that did not pass, 2 a user error (one line)."""
+    """The exit code of one command: 0 done, 1 a check or fit that did not pass or a user's estimator that
+    raised (one line), 2 a user error (one line)."""
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -358,6 +401,9 @@ def main(argv: list[str] | None = None) -> int:
     except VislamError as exc:
         print(f"vislam: error: {exc}", file=sys.stderr)
         return EXIT_USER_ERROR
+    except EstimatorFailed as exc:  # a user's estimator that raised and left nothing to keep
+        print(f"vislam: error: {exc} (nothing written)", file=sys.stderr)
+        return 1
     except OSError as exc:  # an unwritable --out, a file vanishing mid-read
         print(f"vislam: error: {exc.strerror or exc}: {exc.filename or ''}".rstrip(": "), file=sys.stderr)
         return EXIT_USER_ERROR

@@ -188,10 +188,11 @@ MC_RUNS = 10
 
 
 def test_monte_carlo_cli(tmp_path, capsys):
+    """Every linearisation's ANEES; exit 1, as the standard EKF's mean lies outside its bounds (below)."""
     out = tmp_path / "mc"
     args = ["consistency", "synthetic-small", "--runs", str(MC_RUNS), "--jobs", "2", "--landmark-range", "20",
             "--out", str(out)]
-    assert main(args) == 0
+    assert main(args) == 1
     text = capsys.readouterr().out
     assert "mean ANEES" in text and all(name in text for name in LINEARISATIONS)
     assert (out / "anees.png").is_file() and "data:image/png;base64," in (out / "report.html").read_text()
@@ -205,6 +206,10 @@ def test_monte_carlo_cli(tmp_path, capsys):
         assert summary[name]["passed"], (name, summary[name])
         assert summary[name]["anees_mean"] == pytest.approx(np.mean(anees[name]), rel=1e-12)
     assert not summary["standard"]["passed"]  # even over 12 s its overconfidence shows (8.7)
+    only = ["consistency", "synthetic-small", "--runs", str(MC_RUNS), "--jobs", "2", "--landmark-range", "20",
+            "--linearisation", CONSISTENT[0], "--out", str(tmp_path / "one")]
+    assert main(only) == 0  # one linearisation, inside its bounds: the exit code a CI can gate on
+    assert set(json.loads((tmp_path / "one" / "consistency.json").read_text())["summary"]) == {CONSISTENT[0]}
 
 
 def test_the_monte_carlo_catches_an_ekf_whose_noise_model_is_2x_too_tight():
@@ -251,7 +256,7 @@ def test_monte_carlo_cli_rejects_a_bad_range(tmp_path, capsys):
 def test_consistency_cli_checks_any_dataset(tmp_path, capsys):
     """`vislam consistency DATA`: the checks with their limits and figures; exit 1 when one fails (the
     standard EKF's overconfidence on 60 frames of the small drive), 0 when all pass (the invariant
-    EKF's), 2 for a Monte Carlo on a file or a Monte Carlo flag without --runs."""
+    EKF's), 2 for a Monte Carlo on a file, a Monte Carlo flag without --runs or a single check's with it."""
     out = tmp_path / "c"
     code = main(["consistency", "synthetic-small", "--max-frames", "60", "--out", str(out)])
     text = capsys.readouterr().out
@@ -269,7 +274,7 @@ def test_consistency_cli_checks_any_dataset(tmp_path, capsys):
     assert tomllib.loads((out / "config.toml").read_text())["isam2"]["online_covariance_every"] == 3
     assert main(["consistency", str(out / "config.toml"), "--runs", "3", "--out", str(tmp_path / "x")]) == 2
     assert main(["consistency", "synthetic-small", "--landmark-range", "20", "--out", str(tmp_path / "y")]) == 2
-    assert main(["consistency", "synthetic-small", "--runs", "3", "--linearisation", "fej", "--out", str(tmp_path / "z")]) == 2
+    assert main(["consistency", "synthetic-small", "--runs", "3", "--max-frames", "60", "--out", str(tmp_path / "z")]) == 2
 
 
 @pytest.mark.slow
