@@ -241,6 +241,11 @@ def cmd_run(args) -> int:
 
     from vislam.bench import metrics, plugin, runner
 
+    if args.estimator is not None:
+        unused = [flag for flag, given in (("--mode", args.mode != "slam"), ("--marginals", args.marginals),
+                                           ("--linearisation", args.linearisation is not None)) if given]
+        if unused:
+            raise UsageError(f"{', '.join(unused)}: settings of vislam's backends, not of --estimator")
     estimator = None if args.estimator is None else plugin.load(args.estimator)
     cfg = run_config(args)
     cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, mode=args.mode))

@@ -263,3 +263,11 @@ def test_the_bench_refuses_labels_it_uses_and_compare_files_it_cannot_use(tmp_pa
         err = capsys.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1, (flags, err)
     assert not (tmp_path / "x").exists()
+
+
+def test_run_refuses_the_flags_of_vislams_backends_beside_an_estimator(user_filter, tmp_path, capsys):
+    for flags in (["--mode", "mapping"], ["--marginals"], ["--linearisation", "fej"]):
+        assert main(["run", "synthetic-small", "--estimator", f"{user_filter}:WrappedEKF", *flags,
+                     "--out", str(tmp_path / "x")]) == 2
+        assert f"{flags[0]}: settings of vislam's backends" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
