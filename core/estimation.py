@@ -130,7 +130,7 @@ class DelayedInitialisation:
       adds the n-th sighting's factor with that point as the initial estimate. The earlier sightings
       place the landmark and are otherwise discarded, so the stated covariance leaves their information
       out. A linearisation point whose error is not the current pixels' keeps the depth information
-      ``~ d^4`` from being largest where the noise made the point look nearer (README, Monte Carlo).
+      ``~ d^4`` from being largest where the noise made the point look nearer (the README at dd049b8, Monte Carlo).
 
     The EKF also calls :meth:`forget` for a landmark it retires, so that a re-initialisation waits again.
     """

@@ -118,7 +118,7 @@ class EKFConfig:
       right-invariant error). Both alternatives keep the global transform unobservable, which the standard
       EKF does not (it becomes overconfident on long drives). FEJ helps only when first estimates are
       good: with far landmarks it is worse than the standard EKF unless ``NoiseModel.init_max_depth``
-      keeps far first estimates out (the README's Monte Carlo table).
+      keeps far first estimates out (the Monte Carlo table of the README at dd049b8).
     """
 
     mode: str = "slam"

@@ -53,7 +53,7 @@ class ISAM2Config:
     # is invariant to a rigid motion of the whole window, so the marginal factor alone fixes its gauge,
     # as loosely as the drift so far: the window's absolute uncertainty grows with the drive while its
     # relative one does not, and GTSAM 4.3's Cholesky rejects a clique whose equilibrated condition
-    # number passes 6.7e7, about the square of their ratio (README, "The window's anchor"). The
+    # number passes 6.7e7, about the square of their ratio (the README at dd049b8, "The window's anchor"). The
     # anchor caps the absolute part: 0.1 m plus 0.01 rad over a window of ~100 m, about 1 m, a
     # thousand times the relative (mm), so a condition number near 1e6. It is loose against what the
     # frames still to come revise of the first pose (mm to cm): frame 0's prior there (1 mm, 1e-4 rad)
@@ -67,7 +67,7 @@ class ISAM2Config:
     # `relinearize_threshold` (0.1 rad), hence the same default. A far landmark triangulated from one
     # noisy disparity otherwise jumps by tens of metres on a stale linearisation, can land behind the
     # cameras and drag the poses. One update per frame still: a second update in the same frame (the
-    # rule before this one) was about as accurate and twice as slow (README, "Relinearising a landmark
+    # rule before this one) was about as accurate and twice as slow (the README at dd049b8, "Relinearising a landmark
     # that jumps"). None = plain iSAM2.
     relinearize_landmark_angle: float | None = 0.1
     final_updates: int = 2  # extra forced-relinearisation iSAM2 updates in result(), 0 = none
@@ -81,7 +81,7 @@ class ISAM2Config:
     # which moves no estimate measurably, but keeps a landmark determinate when its stereo factors
     # carry none (relinearised behind every camera it is seen from, where GTSAM's stereo factor has
     # zero Jacobians, or all of its sightings down-weighted by the kernel). Without it GTSAM finds the
-    # system indeterminate, and the rebuild after it moved 0027.npz's heading by 5 degrees (README).
+    # system indeterminate, and the rebuild after it moved 0027.npz's heading by 5 degrees (the README at dd049b8).
     # None = no such factor.
     landmark_prior_scale: float | None = 100.0
 

@@ -185,7 +185,7 @@ def with_jumps(dataset, fraction: float, rng) -> Observations:
     more, the rows after a frame j in the middle of the track follow the point on the same ray from the
     camera at j, 10-30% nearer or farther, with the row's own pixel noise. The track does not move in
     the image at j and drifts from its landmark's prediction with the parallax after it, so some of its
-    sightings pass the gates (a model of the course tracker's tracks after a repeated frame, README)."""
+    sightings pass the gates (a model of the course tracker's tracks after a repeated frame, docs/datasets.md)."""
     obs, cam = dataset.observations, dataset.camera
     frames, ids, z = obs.frames_of_rows(), obs.landmark_ids, obs.pixels.copy()
     tracks = np.flatnonzero(np.bincount(ids) >= 6)

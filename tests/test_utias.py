@@ -110,7 +110,7 @@ def test_the_upstream_drives_load_with_their_truth(name, capsys):
     assert (ds.num_frames, ds.num_landmarks) == (frames, landmarks) and ds.gt_world_T_imu is not None
     np.testing.assert_allclose(ds.gt_world_T_imu[0], np.eye(4), atol=1e-12)  # the truth starts at the first frame
     assert np.median(np.abs(ds.observations.pixels[:, 1] - ds.observations.pixels[:, 3])) < 1.0  # rectified
-    # The truth's rotation is world_R_vehicle (README): its rate in the body, log(R_k^T R_k+1) / dt,
+    # The truth's rotation is world_R_vehicle (../shared/data/README.md): its rate in the body, log(R_k^T R_k+1) / dt,
     # follows the gyro at least twice as closely as the inverse reading's (measured: 2.4-3.7x).
     def gyro_misfit(R):
         rate = np.array([so3_log(a.T @ b) for a, b in zip(R[:-1], R[1:])]) / np.diff(ds.timestamps)[:, None]

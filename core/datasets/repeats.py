@@ -15,8 +15,7 @@ pieces fit to 0.59 and 0.58 px, like the others. Moving each later row back by t
 `Observations.repeated_frames` finds the repeats; `repair` drops each repeated row (the copy) and
 gives every piece of a track after a repeat a landmark id of its own, numbered from
 ``first_new_id`` on. A drive without repeats (the generator's, KITTI's) comes back unchanged. Not the
-default (``datasets.load(..., repair_repeats=True)``, ``--repair-repeated-frames``; README,
-"Repeated frames").
+default (``datasets.load(..., repair_repeats=True)``, ``--repair-repeated-frames``; docs/datasets.md).
 """
 
 from __future__ import annotations
