@@ -147,10 +147,10 @@ def covariance_ratios(ekf: Estimate, smoother: Estimate) -> tuple[np.ndarray, np
     return frames, generalised_eigenvalues(ekf.pose_cov[frames], smoother.pose_cov[frames])
 
 
-def compare(ekf: Estimate, smoother: Estimate, limits: Limits = Limits()) -> ConsistencyReport:
+def compare(ekf: Estimate, smoother: Estimate, limits: Limits = Limits(), name: str = "the EKF") -> ConsistencyReport:
     """The EKF (or any estimate) against the smoother's online estimate: every check of the module
     docstring, at ``limits``. A check the estimate cannot feed (no pose or landmark covariances) fails
-    and says that it did not run."""
+    and says that it did not run. ``name`` names the estimate in the failures ("the EKF", a class name)."""
     diff = metrics.ekf_vs_smoother(ekf, smoother)
     d2, lm_d2, common = diff.pose_d2, diff.landmark_d2, diff.landmark_ids
     report = ConsistencyReport(
@@ -177,26 +177,26 @@ def compare(ekf: Estimate, smoother: Estimate, limits: Limits = Limits()) -> Con
     else:
         worst = int(np.argmax(d2))
         if not report.d2_median <= limits.d2_median_max:
-            fail(f"pose d2 median {report.d2_median:.3g} > {limits.d2_median_max}: the EKF's poses drifted from "
+            fail(f"pose d2 median {report.d2_median:.3g} > {limits.d2_median_max}: {name}'s poses drifted from "
                  f"the smoother relative to its own covariance (worst frame {worst}, d2 {d2[worst]:.3g})")
         if not report.d2_p95 <= limits.d2_p95_max:
-            fail(f"pose d2 95th percentile {report.d2_p95:.3g} > {limits.d2_p95_max}: the EKF is overconfident "
+            fail(f"pose d2 95th percentile {report.d2_p95:.3g} > {limits.d2_p95_max}: {name} is overconfident "
                  f"or off on some frames (worst frame {worst}, d2 {d2[worst]:.3g})")
     if not common.size:
-        fail("no landmark in common between the EKF and the smoother: the map check did not run")
+        fail(f"no landmark in common between {name} and the smoother: the map check did not run")
     elif ekf.landmark_cov is None:
         fail(f"the map check did not run: {no_landmark_cov}")
     elif report.landmark_fraction < lm_min:
         bad = common[np.argsort(lm_d2)[-3:]]
         fail(f"only {100 * report.landmark_fraction:.1f}% of {common.size} common landmarks have d2 <= 9 "
-             f"(< {100 * lm_min:.1f}%): the EKF's map drifted (worst ids {bad.tolist()})")
+             f"(< {100 * lm_min:.1f}%): {name}'s map drifted (worst ids {bad.tolist()})")
     if not frames.size:
         fail("the pose covariance check did not run: " + (no_pose_cov if ekf.pose_cov is None else
              "the smoother has no online pose covariances (ISAM2Config.online_covariance_every)"))
     elif report.covariance_ratio < ratio_min:
         worst_k = int(frames[np.argmin(ratios[:, 0])])
         low = int(np.count_nonzero(ratios[:, 0] < ratio_min))
-        fail(f"the EKF's pose covariance is below the smoother's by more than {1 / ratio_min:.3g} in some "
+        fail(f"{name}'s pose covariance is below the smoother's by more than {1 / ratio_min:.3g} in some "
              f"direction at {low} of {frames.size} sampled frames (smallest generalised eigenvalue "
              f"{report.covariance_ratio:.3g} < {ratio_min:.3g} at frame {worst_k}): overconfident")
     if not lm_ids.size:
@@ -205,14 +205,14 @@ def compare(ekf: Estimate, smoother: Estimate, limits: Limits = Limits()) -> Con
     elif report.landmark_covariance_ratio < ratio_min:
         worst_id = int(lm_ids[np.argmin(lm_ratios[:, 0])])
         low = int(np.count_nonzero(lm_ratios[:, 0] < ratio_min))
-        fail(f"the EKF's landmark covariances are below the smoother's by more than {1 / ratio_min:.3g} "
+        fail(f"{name}'s landmark covariances are below the smoother's by more than {1 / ratio_min:.3g} "
              f"in some direction (median smallest generalised eigenvalue {report.landmark_covariance_ratio:.3g} < "
              f"{ratio_min:.3g} over {lm_ids.size} landmarks of the last frame, {low} below; worst id {worst_id})")
     if ekf.pose_cov is None:
         fail(f"the trajectory check did not run: {no_pose_cov} to scale the difference by")
     elif not report.traj_rmse_m <= limits.traj_sigma_max * report.position_sigma_m:
         fail(f"trajectory difference RMSE {report.traj_rmse_m:.3g} m is {report.traj_rmse_m / report.position_sigma_m:.3g} "
-             f"times the EKF's RMS position sigma {report.position_sigma_m:.3g} m (> {limits.traj_sigma_max:.2f})")
+             f"times {name}'s RMS position sigma {report.position_sigma_m:.3g} m (> {limits.traj_sigma_max:.2f})")
     return report
 
 
@@ -416,13 +416,14 @@ def check(dataset, cfg, estimator=None, limits: Limits = Limits()) -> tuple[Cons
     if isinstance(estimator, Estimate):
         if len(estimator.world_T_imu) != dataset.num_frames:
             raise ValueError(f"the estimate has {len(estimator.world_T_imu)} poses for {dataset.num_frames} frames")
-        est = estimator
+        est, name = estimator, "the estimate"
     elif estimator is None:
-        est = runner.run(dataset, "ekf", run_cfg).estimate
+        est, name = runner.run(dataset, "ekf", run_cfg).estimate, "the EKF"
     else:
-        est = _finished(runner.run(dataset, "plugin", run_cfg, estimator=estimator))
+        run = runner.run(dataset, "plugin", run_cfg, estimator=estimator)
+        est, name = _finished(run), run.label
     smoother = runner.run(dataset, "isam2", run_cfg, marginal_ids=final_landmarks(dataset)).estimate
-    return compare(est, smoother, limits), est, smoother
+    return compare(est, smoother, limits, name), est, smoother
 
 
 def write_check(out, name: str, report: ConsistencyReport, ekf: Estimate, smoother: Estimate, cfg,

@@ -112,7 +112,7 @@ def test_the_wrapped_ekf_passes_and_the_tight_one_fails_assert_consistent(classe
     assert report.passed and report.landmarks_compared > 0
     with pytest.raises(AssertionError, match=r"consistency check\(s\) failed") as failed:
         assert_consistent(classes["TightEKF"], "synthetic-small", noise=noise)
-    assert "overconfident" in str(failed.value)
+    assert "overconfident" in str(failed.value) and "TightEKF's" in str(failed.value)  # named, not "the EKF"
 
 
 def test_a_finished_estimate_is_checked_as_its_class_is(classes):
