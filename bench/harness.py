@@ -277,9 +277,10 @@ def bench(loaded: Sequence[Dataset], cfg: config_mod.RunConfig, out: Path, jobs:
     compare = compare or {}
     if compare and len(loaded) != 1:
         raise ConfigError("compare: the trajectory files are of one dataset; bench exactly one with them")
+    taken = {*labels, "isam2 smoothed", loaded[0].gt_kind}  # the runs' and the figures' curves (the truth's kind)
     for label in compare:
-        if label in labels:
-            raise ConfigError(f"compare: {label!r} is the label of a run of the bench; name the file otherwise")
+        if label in taken:
+            raise ConfigError(f"compare: {label!r} names a run or a curve of the bench already; name the file otherwise")
     trajectories = {label: Trajectory(Path(path), *truth.trajectory(path, loaded[0])) for label, path in compare.items()}
     by_name = {d.name: d for d in loaded}
     made = provenance.describe(argv)  # the code as it is when the runs start

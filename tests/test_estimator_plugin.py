@@ -247,14 +247,14 @@ def test_compare_scores_a_tum_trajectory_as_a_backend(tmp_path):
 
 def test_the_bench_refuses_labels_it_uses_and_compare_files_it_cannot_use(tmp_path, capsys):
     """One line and exit 2, nothing written: a class named as one of vislam's runs, a --compare label
-    that is one, a file that is not a TUM trajectory, --compare with two datasets."""
+    that is one or the truth's curve, a file that is not a TUM trajectory, --compare with two datasets."""
     named = tmp_path / "named.py"
     named.write_text("class isam2:\n    def __init__(self, camera, world_T_imu0, noise): pass\n"
                      "    def process(self, frame): pass\n    def result(self): pass\n")
     kitti = tmp_path / "poses.txt"
     kitti.write_text("1 0 0 0 0 1 0 0 0 0 1 0\n")
     cases = [(["--estimator", f"{named}:isam2"], "rename the class"),
-             (["--compare", f"ekf={kitti}"], "'ekf' is the label of a run"),
+             (["--compare", f"ekf={kitti}"], "'ekf' names a run or a curve"),
              (["--compare", f"theirs={kitti}"], "a TUM trajectory has 8"),
              (["--compare", f"theirs={tmp_path / 'none.tum'}"], "trajectory file not found"),
              (["kitti00-vo", "--compare", f"theirs={kitti}"], "exactly one DATA")]
@@ -262,6 +262,9 @@ def test_the_bench_refuses_labels_it_uses_and_compare_files_it_cannot_use(tmp_pa
         assert main(["bench", "synthetic-small", *flags, "--out", str(tmp_path / "x")]) == 2, flags
         err = capsys.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1, (flags, err)
+    # kitti00-vo's poses are a "reference": its curve in the figures has that label
+    assert main(["bench", "kitti00-vo", "--compare", f"reference={kitti}", "--out", str(tmp_path / "x")]) == 2
+    assert "'reference' names a run or a curve" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
 
 
