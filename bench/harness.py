@@ -71,17 +71,17 @@ def bench_runs(cfg: config_mod.RunConfig, estimator: str | None = None) -> dict[
     return runs
 
 
-def run_all(loaded: dict[str, Dataset], configs: dict[str, config_mod.RunConfig], jobs: int,
+def run_all(loaded: dict[str, Dataset], runs: dict[str, dict[str, tuple[str, config_mod.RunConfig]]], jobs: int,
             estimator: str | None = None) -> dict[str, dict[str, runner.RunResult | plugin.EstimatorFailed]]:
-    """Each (dataset, backend) in its own spawned process, ``jobs`` at a time, with that dataset's
-    config (the EKF in SLAM mode); the user's estimator, named by its spec, is loaded in its own process
+    """Each run of ``runs`` (per dataset, `bench_runs`: label -> backend and config) in its own spawned
+    process, ``jobs`` at a time; the user's estimator, named by its spec, is loaded in its own process
     too. A user's estimator that gave nothing to keep is its `plugin.EstimatorFailed`."""
     ctx = multiprocessing.get_context("spawn")
-    results: dict[str, dict] = {s: dict.fromkeys(bench_runs(configs[s], estimator)) for s in loaded}
+    results: dict[str, dict] = {s: dict.fromkeys(runs[s]) for s in loaded}
     with futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, max_tasks_per_child=1) as pool:
         todo = {pool.submit(runner.run, ds, backend, run_cfg, label=label,
                             estimator=estimator if backend == "plugin" else None): (s, label)
-                for s, ds in loaded.items() for label, (backend, run_cfg) in bench_runs(configs[s], estimator).items()}
+                for s, ds in loaded.items() for label, (backend, run_cfg) in runs[s].items()}
         for fut in futures.as_completed(todo):
             spec, label = todo[fut]
             try:
@@ -290,7 +290,8 @@ def bench(loaded: Sequence[Dataset], cfg: config_mod.RunConfig, out: Path, jobs:
             fits[name] = calibrate.fit([dataset], cfg.noise, calibrate.settings(cfg))
             configs[name] = calibrate.apply(cfg, fits[name])
             print(f"{name}: " + calibrate.describe(fits[name]).replace("\n", "\n  "))
-    results = run_all(by_name, configs, jobs, estimator)
+    runs = {name: bench_runs(configs[name], estimator) for name in by_name}  # label -> (backend, config), per dataset
+    results = run_all(by_name, runs, jobs, estimator)
     summary = {"datasets": {}, "provenance": made, "preset": preset, "calibrated": bool(calibrate_noise),
                "config": config_mod.as_dict(cfg), "machine": {"cpus": os.cpu_count()}}
     figs = {}
@@ -303,10 +304,9 @@ def bench(loaded: Sequence[Dataset], cfg: config_mod.RunConfig, out: Path, jobs:
                 summary["datasets"][name]["calibration"] = fits[name].summary()
                 (stage / name).mkdir(parents=True, exist_ok=True)
                 (stage / name / "noise.toml").write_text(calibrate.toml_text(fits[name], [name]))
-            runs = bench_runs(configs[name], estimator)
             for label, r in res.items():
                 if isinstance(r, runner.RunResult):  # a failed estimator's frames too, if it kept any
-                    runner.write_files(stage / name, dataset, r, runs[label][1])
+                    runner.write_files(stage / name, dataset, r, runs[name][label][1])
             figs[name] = figures(stage, dataset, res, compared, series, trajectories)
         files.write_json(stage / "metrics.json", summary)
         (stage / "config.toml").write_text(config_mod.to_toml(cfg))

@@ -203,17 +203,20 @@ def scoreboard(summary: dict) -> tuple[str, list[str], list[list[str]]]:
     return "Scoreboard: ARMSE (unaligned, Clement et al. 2015) / ATE (4-DoF) against the truth", header, rows
 
 
+def _aligned(header: list[str], rows: list[list[str]]) -> list[str]:
+    """The header and the rows as lines of left-aligned columns, two spaces apart."""
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
+    fmt = "  ".join(f"{{:{w}}}" for w in widths)
+    return [fmt.format(*header)] + [fmt.format(*r) for r in rows]
+
+
 def console_table(summary: dict) -> str:
     _, header, rows = next(t for t in tables(summary) if t[0] == "Backends")
     keep = [header.index(h) for h in ("dataset", "backend", "ATE 4-DoF [m]", "runtime [s]", "median [ms]", "peak RSS [MB]")]
-    widths = [max(len(header[i]), *(len(r[i]) for r in rows)) for i in keep]
-    fmt = "  ".join(f"{{:{w}}}" for w in widths)
-    return "\n".join([fmt.format(*(header[i] for i in keep))] + [fmt.format(*(r[i] for i in keep)) for r in rows])
+    return "\n".join(_aligned([header[i] for i in keep], [[r[i] for i in keep] for r in rows]))
 
 
 def scoreboard_text(summary: dict) -> str:
     """The scoreboard as aligned text: its title, then a row per dataset."""
     title, header, rows = scoreboard(summary)
-    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
-    fmt = "  ".join(f"{{:{w}}}" for w in widths)
-    return "\n".join([title, fmt.format(*header)] + [fmt.format(*r) for r in rows])
+    return "\n".join([title] + _aligned(header, rows))

@@ -338,21 +338,23 @@ class RightSigmaChoice:
     steps: int
 
 
-def _vision_steps(w: _Window, noise: NoiseModel, cfg: CalibrationConfig, ratio: float) -> np.ndarray:
+def _counted_steps(w: _Window, noise: NoiseModel) -> tuple[np.ndarray, np.ndarray]:
+    """The steps ``k - 1 -> k`` of a window whose frames share ``STEP_LANDMARKS`` landmarks (n,), and
+    the translation (m) the velocities integrate to over each (n, 3), in the frame of the step's start."""
+    ids_of = {k: set(w.ids[w.frames == k].tolist()) for k in range(w.start, w.stop)}
+    steps = np.array([k for k in range(w.start + 1, w.stop) if len(ids_of[k] & ids_of[k - 1]) >= STEP_LANDMARKS], dtype=np.int64)
+    ds = w.dataset
+    measured = [motion_increment(noise.corrected(ds.velocities[k - 1]), float(ds.timestamps[k] - ds.timestamps[k - 1]))[:3, 3]
+                for k in steps]
+    return steps, np.array(measured).reshape(-1, 3)
+
+
+def _vision_steps(w: _Window, noise: NoiseModel, cfg: CalibrationConfig, ratio: float, steps: np.ndarray) -> np.ndarray:
     """The window solved from its stereo factors alone (``ratio`` for uR of tracked sightings); the
-    translation (m) of each step's visual motion less the velocities' motion, (n, 3) in the frame of
-    the step's start, for the steps whose frames share ``STEP_LANDMARKS`` landmarks."""
+    translation (m) of each of ``steps``' visual motion (n, 3), in the frame of the step's start."""
     g, initial = _graph(dataclasses.replace(w, values=None), noise, cfg.huber_k, ratio, motion=False)
     sol = factors.solve_batch(g, initial, "lm", cfg.lm_iterations, 1e-6, 1e-9)
-    ids_of = {k: set(w.ids[w.frames == k].tolist()) for k in range(w.start, w.stop)}
-    out = []
-    for k in range(w.start + 1, w.stop):
-        if len(ids_of[k] & ids_of[k - 1]) >= STEP_LANDMARKS:
-            visual = sol.atPose3(X(k - 1)).inverse().compose(sol.atPose3(X(k))).matrix()
-            tau = float(w.dataset.timestamps[k] - w.dataset.timestamps[k - 1])
-            measured = motion_increment(noise.corrected(w.dataset.velocities[k - 1]), tau)
-            out.append(visual[:3, 3] - measured[:3, 3])
-    return np.array(out).reshape(-1, 3)
+    return np.array([sol.atPose3(X(k - 1)).inverse().compose(sol.atPose3(X(k))).translation() for k in steps]).reshape(-1, 3)
 
 
 def select_right_sigma_ratio(datasets: list[Dataset], noise: NoiseModel = NoiseModel(),
@@ -373,14 +375,22 @@ def select_right_sigma_ratio(datasets: list[Dataset], noise: NoiseModel = NoiseM
     of Statistical Learning*, 2009, 7.10). Windows that fail to solve for a candidate are left out of
     every candidate; with fewer than ``MIN_STEPS`` steps (a drive with a few features a frame) nothing
     is chosen and the ratio stays 1."""
-    windows = [w for ds in datasets for w in _windows(ds, noise, config.window)]
+    return _select_right_sigma_ratio([w for ds in datasets for w in _windows(ds, noise, config.window)], noise, config,
+                                     candidates)
+
+
+def _select_right_sigma_ratio(windows: list[_Window], noise: NoiseModel, config: CalibrationConfig,
+                              candidates=RIGHT_SIGMA_RATIOS) -> RightSigmaChoice:
+    """`select_right_sigma_ratio` over windows already cut (their warm starts are left alone)."""
     per_window = []
     for w in windows:
+        steps, measured = _counted_steps(w, noise)
+        if not steps.size:
+            continue
         try:
-            steps = [_vision_steps(w, noise, config, ratio) for ratio in candidates]
+            per_window.append([_vision_steps(w, noise, config, ratio, steps) - measured for ratio in candidates])
         except (RuntimeError, np.linalg.LinAlgError):
             continue
-        per_window.append(steps)
     squares = np.array([np.concatenate([np.sum(w[i] ** 2, axis=1) for w in per_window] or [np.zeros(0)])
                         for i in range(len(candidates))])
     if squares.shape[1] < MIN_STEPS:
@@ -475,10 +485,10 @@ def calibrate(datasets: list[Dataset], noise: NoiseModel = NoiseModel(), config:
     (module docstring), after choosing the smoother's ``right_sigma_ratio`` (`select_right_sigma_ratio`,
     with ``fit_right_sigma_ratio``), with which the windows are then built. ``progress``: None, or a
     callable told ``progress(windows_per_iteration)`` after each window solve."""
-    right_sigma = select_right_sigma_ratio(datasets, noise, config) if config.fit_right_sigma_ratio else None
+    windows = [w for ds in datasets for w in _windows(ds, noise, config.window)]
+    right_sigma = _select_right_sigma_ratio(windows, noise, config) if config.fit_right_sigma_ratio else None
     if right_sigma is not None:
         config = dataclasses.replace(config, right_sigma_ratio=right_sigma.ratio)
-    windows = [w for ds in datasets for w in _windows(ds, noise, config.window)]
     q = np.asarray(noise.process_noise, dtype=float).copy()
     pixel = float(noise.pixel_sigma)
     bias = np.asarray(noise.velocity_bias, dtype=float).copy()
