@@ -122,26 +122,56 @@ class StereoCamera:
         J[..., 2, 2] = dd_duR
         return J
 
-    def triangulate(self, world_T_imu: np.ndarray, z: np.ndarray, pixel_var: float, pose_cov: np.ndarray | None = None):
+    def triangulate(self, world_T_imu: np.ndarray, z: np.ndarray, pixel_var: float, pose_cov: np.ndarray | None = None,
+                    unscented: bool = False):
         """World points (N, 3) from pixels (N, 4) seen at ``world_T_imu``, and their covariances.
 
         ``m_world = world_T_imu imu_T_cam p_cam(z)``; ``Sigma_m = J Sigma_z J^T (+ Hx Sigma_T Hx^T)`` with
         ``J = world_R_cam dp_cam/dz`` and, when ``pose_cov`` (6x6, right perturbation) is given,
         ``Hx = dm_world/ddxi = world_R_imu [I, -p_imu^]`` for ``p_imu = imu_T_cam p_cam``. Returns
         ``m_world`` (N, 3), ``Sigma_m`` (N, 3, 3) and ``Hx`` (N, 3, 6) (the cross-covariance with the
-        pose is ``Hx Sigma_T``).
+        pose is ``Hx Sigma_T``). With ``unscented``, ``p_cam`` and its covariance are the moments of
+        :meth:`unscented_triangulation` instead of the linearisation's.
         """
         z = np.atleast_2d(z)
-        p_cam = self.triangulate_camera(z)
+        world_R_cam = world_T_imu[:3, :3] @ self.imu_T_cam[:3, :3]
+        if unscented:
+            p_cam, cov_cam = self.unscented_triangulation(z, pixel_var)
+            cov = world_R_cam @ cov_cam @ world_R_cam.T
+        else:
+            p_cam = self.triangulate_camera(z)
+            J = np.einsum("ij,njk->nik", world_R_cam, self.triangulation_jacobian(z))
+            cov = pixel_var * J @ np.swapaxes(J, -1, -2)
         p_imu = se3.transform_points(self.imu_T_cam, p_cam)
         m_world = se3.transform_points(world_T_imu, p_imu)
-        world_R_cam = world_T_imu[:3, :3] @ self.imu_T_cam[:3, :3]
-        J = np.einsum("ij,njk->nik", world_R_cam, self.triangulation_jacobian(z))
-        cov = pixel_var * J @ np.swapaxes(J, -1, -2)
         Hx = np.einsum("ij,njk->nik", world_T_imu[:3, :3], se3.odot(p_imu)[:, :3, :])
         if pose_cov is not None:
             cov = cov + Hx @ pose_cov @ np.swapaxes(Hx, -1, -2)
         return m_world, cov, Hx
+
+    def unscented_triangulation(self, z: np.ndarray, pixel_var: float) -> tuple[np.ndarray, np.ndarray]:
+        """Mean (N, 3) and covariance (N, 3, 3) in the left optical frame of the point triangulated from
+        pixels ``z`` (N, 4) with iid noise ``pixel_var``, by the unscented transform (Julier & Uhlmann,
+        "Unscented filtering and nonlinear estimation", Proc. IEEE 2004): the 2n = 8 sigma points
+        ``z +- sqrt(n pixel_var) e_i`` with weights ``1 / 2n`` (kappa = 0), mapped by
+        :meth:`triangulate_camera`. The depth ``fsu b / d`` is convex in the disparity: where the
+        disparity's noise is a sizeable share of it (far points), the linearisation's mean is short of the
+        points the pixels admit and its covariance too small, while these moments keep the second-order
+        terms. Where a sigma point has no positive disparity (``d <= sqrt(n pixel_var)``) its depth is not
+        defined: those rows keep the linearisation's moments."""
+        z = np.atleast_2d(np.asarray(z, dtype=float))
+        n = z.shape[-1]
+        spread = np.sqrt(n * pixel_var)
+        sigma = np.concatenate([z[None] + spread * np.eye(n)[:, None], z[None] - spread * np.eye(n)[:, None]])  # (2n, N, 4)
+        points = self.triangulate_camera(sigma)
+        mean = points.mean(axis=0)
+        d = points - mean
+        cov = np.einsum("kni,knj->nij", d, d) / (2 * n)
+        linear = ~(self.disparity(z) > spread)
+        if np.any(linear):
+            J = self.triangulation_jacobian(z[linear])
+            mean[linear], cov[linear] = self.triangulate_camera(z[linear]), pixel_var * J @ np.swapaxes(J, -1, -2)
+        return mean, cov
 
     def triangulate_views(self, world_T_imus: np.ndarray, z: np.ndarray, m0: np.ndarray, iterations: int = 10) -> np.ndarray:
         """Gauss-Newton point (3,) of one landmark from its sightings ``z`` (n, 4) at poses (n, 4, 4), from ``m0``.

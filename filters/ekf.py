@@ -63,7 +63,7 @@ from vislam.filters import invariant
 from vislam.filters.prediction import motion
 
 MODES = ("deadreckon", "mapping", "slam")
-LANDMARK_INITS = ("triangulation", "constant")
+LANDMARK_INITS = ("unscented", "triangulation", "constant")
 LINEARISATIONS = ("standard", "fej", "invariant")
 STAT_KEYS = ("observations", "observations_used", "gated_disparity_depth", "duplicate_observations", "gated_chi2",
              "gated_posterior", "behind_camera", "tracks_ended", "ignored_ended_tracks",
@@ -82,7 +82,10 @@ class EKFConfig:
     - ``landmark_init``: ``"triangulation"`` (stereo triangulation at the first valid sighting, or the one
       :class:`vislam.core.estimation.DelayedInitialisation` picks, at the point it gives, with covariance
       ``G R G^T + Hx Sigma_pose Hx^T`` and cross-covariance ``Hx Sigma_pose,.``; in mapping mode the pose is
-      given, so only ``G R G^T``) or ``"constant"`` (``landmark_init_var I``, uncorrelated; course: 5e-3).
+      given, so only ``G R G^T``), ``"unscented"`` (the same with the point and ``G R G^T`` replaced by the
+      unscented transform's moments of the triangulation, :meth:`StereoCamera.unscented_triangulation`,
+      and ``Hx`` at that point: far landmarks start farther and less certain, as their pixels admit) or
+      ``"constant"`` (``landmark_init_var I``, uncorrelated; course: 5e-3).
     - ``landmark_init_var``: m^2 per axis, used by ``"constant"`` only.
     - ``chi2_probability``: per-observation Mahalanobis gate ``d2 <= chi2_4^-1(p)`` with the
       observation's own 4x4 innovation covariance; ``None`` disables it (and the posterior test).
@@ -122,7 +125,7 @@ class EKFConfig:
     """
 
     mode: str = "slam"
-    landmark_init: str = "triangulation"
+    landmark_init: str = "unscented"
     landmark_init_var: float = 5e-3
     chi2_probability: float | None = 0.999
     posterior_gate: bool = True
@@ -341,7 +344,7 @@ class EKF:
         `DelayedInitialisation.initial_pixels` for the pixels it linearises at)."""
         z, inconsistent = self._initialisation.initial_pixels(ids, z, self.mu, self._poses.__getitem__)
         self.stats["inconsistent_sightings"] += inconsistent
-        m, pixel_cov, Hx = self.camera.triangulate(self.mu, z, self._pixel_var)
+        m, pixel_cov, Hx = self.camera.triangulate(self.mu, z, self._pixel_var, unscented=self.config.landmark_init == "unscented")
         n = len(ids)
         if self.config.landmark_init == "constant":
             pixel_cov = np.broadcast_to(self.config.landmark_init_var * np.eye(3), (n, 3, 3))

@@ -119,7 +119,7 @@ class DenseJointEKF:
             self.ended.update(int(i) for i in ids[~keep])
         new = ok & ~known
         for i, zi in zip(frame.landmark_ids[new], frame.pixels[new]):
-            m, cov, Hx = self.camera.triangulate(self.mu, zi[None], var)
+            m, cov, Hx = self.camera.triangulate(self.mu, zi[None], var, unscented=self.config.landmark_init == "unscented")
             D = len(self.P)
             cross = Hx[0] @ self.P[:6]
             P = np.zeros((D + 3, D + 3))

@@ -215,14 +215,18 @@ def test_cli_calibrate_writes_a_config_that_run_takes(tmp_path, capsys):
 @pytest.mark.parametrize("backend", ["deadreckon", "ekf", "isam2"])
 def test_every_backend_integrates_the_velocities_less_the_bias(backend):
     """Noise-free velocities with a known bias: with ``velocity_bias`` set to it, every backend's
-    trajectory is the truth; without it, dead reckoning drifts (so the check can fail)."""
+    trajectory is the truth; without it, dead reckoning drifts (so the check can fail). The EKF starts
+    landmarks by the linearised triangulation, whose fixed point the noise-free truth is (the unscented
+    one is a second-order term of the 1 px model away)."""
     import dataclasses
 
     from vislam.bench import config, runner
+    from vislam.filters.ekf import EKFConfig
 
     cfg = synthetic.preset("small", frames=60, pixel_sigma=0.0, velocity_noise_density=(0.0,) * 6, velocity_bias=BIAS)
     drive = synthetic.generate(cfg)
-    run = dataclasses.replace(config.RunConfig(), noise=NoiseModel(velocity_bias=BIAS))
+    run = dataclasses.replace(config.RunConfig(), noise=NoiseModel(velocity_bias=BIAS),
+                              ekf=EKFConfig(landmark_init="triangulation"))
     est = runner.run(drive, backend, run, progress=False).estimate
     err = np.linalg.norm(est.world_T_imu[:, :3, 3] - drive.gt_world_T_imu[:, :3, 3], axis=1).max()
     assert err < 1e-3

@@ -1,5 +1,6 @@
 """Stereo camera against GTSAM's StereoCamera and numeric Jacobians."""
 
+import pytest
 import gtsam
 import numpy as np
 from vislam.core import se3
@@ -113,3 +114,55 @@ def test_triangulate_views_is_gtsams_triangulation_of_the_left_and_right_cameras
     # noise-free sightings: the true point, from a start 10% off
     clean = np.array([camera.project(T, m)[0] for T in poses])
     np.testing.assert_allclose(camera.triangulate_views(poses, clean, 1.1 * m[0]), m[0], atol=1e-8)
+
+
+def test_unscented_triangulation_is_the_closed_form_of_its_sigma_points():
+    """Only uL and uR move the disparity: ``uL +- s`` and ``uR -+ s`` (``s = sqrt(4 var)``) give ``d +- s``
+    twice each and vL, vR leave it, so the mean depth is ``fb (2/(d+s) + 2/(d-s) + 4/d) / 8`` and its
+    variance the same weights on the squared deviations, computed here apart from the method."""
+    var = 0.7**2
+    z = camera.project_camera(np.array([[3.0, -1.0, 60.0], [-2.0, 0.5, 8.0]]))
+    mean, cov = camera.unscented_triangulation(z, var)
+    fb, s = camera.fsu * camera.baseline, 2.0 * np.sqrt(var)
+    for j, zj in enumerate(z):
+        d = zj[0] - zj[2]
+        depths = np.array([fb / (d + s)] * 2 + [fb / (d - s)] * 2 + [fb / d] * 4)
+        assert mean[j, 2] == pytest.approx(depths.mean(), rel=1e-12)
+        assert cov[j, 2, 2] == pytest.approx(np.mean((depths - depths.mean()) ** 2), rel=1e-10)
+    # the far point's mean lies beyond its direct triangulation: the depth is convex in the disparity
+    assert mean[0, 2] > camera.triangulate_camera(z[0])[2] * 1.005
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+def test_unscented_triangulation_tends_to_the_linearisation_for_small_noise():
+    """Its moments differ from ``(p(z), var J J^T)`` by terms of relative order ``var / d^2``."""
+    z = camera.project_camera(np.array([[3.0, -1.0, 40.0], [-2.0, 0.5, 8.0]]))
+    J = camera.triangulation_jacobian(z)
+    for var in (1e-2, 1e-4):
+        mean, cov = camera.unscented_triangulation(z, var)
+        linear = var * J @ np.swapaxes(J, 1, 2)
+        d = camera.disparity(z)
+        assert np.all(np.abs(mean - camera.triangulate_camera(z)).max(axis=1) <= 10 * var / d**2 * np.abs(camera.triangulate_camera(z)).max(axis=1))
+        assert np.allclose(cov, linear, rtol=30 * var / d.min() ** 2, atol=0)
+
+
+def test_unscented_triangulation_keeps_the_linearisation_where_a_sigma_point_has_no_disparity():
+    z = camera.project_camera(np.array([[3.0, -1.0, 300.0], [-2.0, 0.5, 8.0]]))  # disparity 1.3 px
+    var = 1.0  # sigma points at d - 2 px: behind the camera
+    mean, cov = camera.unscented_triangulation(z, var)
+    J = camera.triangulation_jacobian(z[:1])
+    assert np.allclose(mean[0], camera.triangulate_camera(z[0]), rtol=1e-12)
+    assert np.allclose(cov[0], var * J[0] @ J[0].T, rtol=1e-12)
+    assert mean[1, 2] > camera.triangulate_camera(z[1])[2]  # the near one keeps its own moments
+
+
+def test_triangulate_unscented_maps_the_moments_to_the_world():
+    T = se3.exp(np.array([5.0, -2.0, 0.3, 0.02, -0.01, 0.7]))
+    z = camera.project_camera(np.array([[3.0, -1.0, 50.0]]))
+    m, cov, Hx = camera.triangulate(T, z, 0.5, unscented=True)
+    p_cam, cov_cam = camera.unscented_triangulation(z, 0.5)
+    world_T_cam = T @ camera.imu_T_cam
+    assert np.allclose(m[0], world_T_cam[:3, :3] @ p_cam[0] + world_T_cam[:3, 3])
+    assert np.allclose(cov[0], world_T_cam[:3, :3] @ cov_cam[0] @ world_T_cam[:3, :3].T)
+    p_imu = se3.transform_points(camera.imu_T_cam, p_cam)
+    assert np.allclose(Hx[0], T[:3, :3] @ se3.odot(p_imu)[0, :3, :])  # at the moments' mean

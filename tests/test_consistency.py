@@ -234,16 +234,19 @@ def test_the_time_mean_bounds_are_students_t():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("sightings", [2, 1])
-def test_two_sightings_make_the_invariant_ekf_consistent_at_60_m(sightings):
-    """The default 400-frame drive, landmarks to 60 m, seeds 0..24, the configuration that ships but
-    for ``init_sightings``: started at the Gauss-Newton point of its first two sightings, the invariant
-    EKF's mean ANEES is inside its bounds; started from one triangulation (the default) it is above
-    them: the test can fail, on the fault it is about."""
+@pytest.mark.parametrize("landmark_init, sightings, passes", [("unscented", 1, True), ("triangulation", 1, False),
+                                                              ("triangulation", 2, True)])
+def test_the_invariant_ekf_is_consistent_at_60_m_with_the_unscented_initialisation(landmark_init, sightings, passes):
+    """The default 400-frame drive, landmarks to 60 m, seeds 0..24, the configuration that ships (the
+    unscented moments of the first triangulation): the invariant EKF's mean ANEES is inside its bounds.
+    The linearised triangulation of one sighting (1 px of disparity noise is 16% of depth at 60 m) starts
+    far landmarks too near and too certain and is above them: the test fails on the fault it is about.
+    Two sightings at their Gauss-Newton point also pass (linearised at a point two sightings fix)."""
     cfg = config.resolve()
-    cfg = dataclasses.replace(cfg, noise=dataclasses.replace(cfg.noise, init_sightings=sightings))
+    cfg = dataclasses.replace(cfg, noise=dataclasses.replace(cfg.noise, init_sightings=sightings),
+                              ekf=dataclasses.replace(cfg.ekf, landmark_init=landmark_init))
     s = consistency.monte_carlo(cfg, 25, jobs=2, variants=("invariant",))["summary"]["invariant"]
-    assert s["passed"] == (sightings == 2), s
+    assert s["passed"] == passes, s
 
 
 def test_monte_carlo_cli_rejects_a_bad_range(tmp_path, capsys):

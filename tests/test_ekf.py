@@ -37,8 +37,9 @@ def test_marginalised_filter_equals_dense_joint_ekf(small_drive):
     kept = run(data, retire_after=None, chi2_probability=config.chi2_probability)
     assert kept.stats["landmarks_retired"] == kept.stats["tracks_ended"]  # only a track that failed the gates left
     assert np.abs(kept.world_T_imu - ekf.world_T_imu).max() < 1e-9
-    # active landmarks at the end are the joint EKF's too
-    final = [i for i in ekf.landmark_ids if i in data.observations.frame(data.num_frames - 1)[0]]
+    # active landmarks at the end are the joint EKF's too (an ended track's landmark is marginalised by
+    # the filter but still corrected through its correlations in the dense one)
+    final = [i for i in ekf.landmark_ids if i in data.observations.frame(data.num_frames - 1)[0] and i not in reference.ended]
     ref_m = reference.m[[reference.slot[i] for i in final]]
     assert np.abs(ekf.landmarks[np.searchsorted(ekf.landmark_ids, final)] - ref_m).max() < 1e-9
 
@@ -97,9 +98,11 @@ def test_beyond_max_landmarks_the_longest_unseen_leave_the_state_and_come_back_n
 
 
 def test_noise_free_drive_stays_on_the_truth(rigid_noise_free_drive):
+    """The truth is the fixed point of the linearised triangulation (the unscented one starts landmarks at
+    the mean their pixel noise admits, a second-order term away: ~2e-9 m here)."""
     data = rigid_noise_free_drive
     noise = NoiseModel(process_noise=(1e-10,) * 6, pixel_sigma=1e-3, prior_sigma=(1e-9,) * 6)
-    est = run(data, noise)
+    est = run(data, noise, landmark_init="triangulation")
     gt = data.gt_world_T_imu
     assert np.abs(est.world_T_imu[:, :3, 3] - gt[:, :3, 3]).max() < 1e-9
     assert np.abs(est.world_T_imu[:, :3, :3] - gt[:, :3, :3]).max() < 1e-9
@@ -169,7 +172,7 @@ def test_posterior_test_drops_an_outlier_the_innovation_gate_lets_through():
     np.testing.assert_allclose(tested.P, without_row.P, atol=1e-12)
     untested = run_frames(make_frame(1, ids, shifted), EKFConfig(posterior_gate=False, end_failed_tracks=False))
     assert untested.stats["gated_posterior"] == 0 and untested.stats["observations_used"] == 8
-    shift = [np.linalg.norm(se3.log(e.mu)) for e in (tested, untested)]
+    shift = [np.linalg.norm(se3.log(se3.inverse(without_row.mu) @ e.mu)) for e in (tested, untested)]
     assert shift[0] < 1e-9 < 1e-3 < shift[1]  # the outlier moved the untested filter's pose
 
 
@@ -326,14 +329,17 @@ def test_slam_with_outliers_beats_dead_reckoning():
     assert max(ratios) < 1.0 and np.median(ratios) < 0.5, ratios
 
 
-def test_landmark_initial_covariance():
-    """Triangulation: ``G R G^T + Hx Sigma Hx^T`` and cross-covariance ``Hx Sigma``; constant: ``var I``, uncorrelated."""
-    z = camera.project_camera(np.array([[1.0, 0.5, 10.0], [-1.0, 0.2, 12.0]]))
+@pytest.mark.parametrize("init", ["unscented", "triangulation"])
+def test_landmark_initial_covariance(init):
+    """Triangulation (unscented or linearised moments): ``C + Hx Sigma Hx^T`` and cross-covariance
+    ``Hx Sigma`` at the moments' mean; constant: ``var I``, uncorrelated."""
+    z = camera.project_camera(np.array([[1.0, 0.5, 10.0], [-1.0, 0.2, 50.0]]))
     noise = NoiseModel()
-    tri = EKF(camera, np.eye(4), noise, EKFConfig())
+    tri = EKF(camera, np.eye(4), noise, EKFConfig(landmark_init=init))
     tri.process(make_frame(0, [0, 1], z))
-    _, pixel_cov, Hx = camera.triangulate(np.eye(4), z, noise.pixel_sigma**2)
+    m, pixel_cov, Hx = camera.triangulate(np.eye(4), z, noise.pixel_sigma**2, unscented=init == "unscented")
     Sigma = noise.prior_covariance
+    assert np.allclose(tri.result().landmarks, m, rtol=1e-12)
     assert np.allclose(tri.P[6:9, :6], Hx[0] @ Sigma, rtol=1e-12, atol=1e-15)
     assert np.allclose(tri.P[6:9, 6:9], pixel_cov[0] + Hx[0] @ Sigma @ Hx[0].T, rtol=1e-12)
     assert np.allclose(tri.P[6:9, 9:12], Hx[0] @ Sigma @ Hx[1].T, rtol=1e-12, atol=1e-15)

@@ -39,8 +39,9 @@ def final_nullspace(ekf: EKF) -> np.ndarray:
 def nullspace_violations(data, linearisation: str) -> np.ndarray:
     """``max |H N| / (max |H_pose| max |N|)`` per update, ``N`` the unobservable global-transform directions
     carried through the filter's own linear maps: ``N <- diag(A, I) N`` at every pose transform,
-    ``N <- [N; Hx N_pose]`` at every augmentation (no retirement, so no rows are dropped)."""
-    ekf = EKF(data.camera, data.initial_world_T_imu, NoiseModel(), EKFConfig(linearisation=linearisation, retire_after=None))
+    ``N <- [N; Hx N_pose]`` at every augmentation (no retirement and no ended tracks, so no rows are dropped)."""
+    ekf = EKF(data.camera, data.initial_world_T_imu, NoiseModel(),
+              EKFConfig(linearisation=linearisation, retire_after=None, end_failed_tracks=False))
     N, out = [initial_nullspace(linearisation, data.initial_world_T_imu)], []
     transform_pose, augment, joint_update = upd.transform_pose, upd.augment, upd.joint_update
 
@@ -70,7 +71,8 @@ def test_consistent_linearisations_keep_the_global_transform_in_the_nullspace(sm
     unobservable global transform."""
     data = small_drive.select(max_frames=12)
     consistent, standard = nullspace_violations(data, linearisation), nullspace_violations(data, "standard")
-    assert len(consistent) == len(standard) == data.num_frames - 1  # every frame after the first updates
+    # every frame after the first updates (a frame whose posterior test drops a sighting updates twice)
+    assert min(len(consistent), len(standard)) >= data.num_frames - 1
     assert consistent.max() < 1e-12
     assert standard[1:].min() > 1e-4  # frame 1 still linearises at the first estimates
 
@@ -103,9 +105,12 @@ def test_estimates_do_not_depend_on_the_prior_along_the_nullspace(small_drive, l
 
 @pytest.mark.parametrize("linearisation", CONSISTENT)
 def test_consistent_linearisations_on_the_noise_free_drive_stay_on_the_truth(rigid_noise_free_drive, linearisation):
+    """The truth is the fixed point of the linearised triangulation; the unscented one (the default) starts
+    a landmark at the mean its pixel noise admits, a second-order term (~1e-8 relative here) away."""
     data = rigid_noise_free_drive
     noise = NoiseModel(process_noise=(1e-10,) * 6, pixel_sigma=1e-3, prior_sigma=(1e-9,) * 6)
-    est, standard = run(data, noise, linearisation=linearisation), run(data, noise)
+    est = run(data, noise, linearisation=linearisation, landmark_init="triangulation")
+    standard = run(data, noise, landmark_init="triangulation")
     assert np.abs(est.world_T_imu - data.gt_world_T_imu).max() < 1e-9
     assert np.abs(est.landmarks - data.gt_landmarks[est.landmark_ids]).max() < 1e-9
     assert np.abs(est.world_T_imu - standard.world_T_imu).max() < 1e-9

@@ -59,7 +59,7 @@ def test_a_landmark_seen_twice_in_a_frame_uses_its_first_valid_row():
     ekf = EKF(camera, np.eye(4), NoiseModel(), EKFConfig())
     ekf.process(make_frame(0, [5, 5, 5, 6], np.vstack([bad, z[0], z[1], z[2]])))
     assert ekf._active.tolist() == [5, 6] and len(ekf.P) == 12  # initialised once
-    assert np.allclose(ekf._mean[5], camera.triangulate(np.eye(4), z[:1], 1.0)[0][0])
+    assert np.allclose(ekf._mean[5], camera.triangulate(np.eye(4), z[:1], 1.0, unscented=True)[0][0])
     assert ekf.stats["duplicate_observations"] == 1 and ekf.stats["gated_disparity_depth"] == 1
 
 

@@ -612,7 +612,8 @@ def test_duplicates_and_delayed_initialisation_match_the_ekf():
 
 def test_init_sightings_matches_the_ekf():
     """``init_sightings = 2`` on a handmade stream (the camera stands still): both backends hold each
-    landmark's first valid sighting and start it at its second, at the Gauss-Newton point of both."""
+    landmark's first valid sighting and start it at its second, at the Gauss-Newton point of both (the
+    EKF's linearised triangulation; its default, the unscented one, starts at the moments around it)."""
     from vislam.filters.ekf import EKF, EKFConfig
 
     cam = synthetic.kitti_camera()
@@ -623,7 +624,7 @@ def test_init_sightings_matches_the_ekf():
         ([6, 7], [at(10.0, -1.0), at(12.0, 2.0)]),  # 7 enters
     ]
     noise = NoiseModel(init_sightings=2)
-    ekf = EKF(cam, np.eye(4), noise, EKFConfig())
+    ekf = EKF(cam, np.eye(4), noise, EKFConfig(landmark_init="triangulation"))
     smoother = ISAM2Smoother(cam, np.eye(4), noise, ISAM2Config())
     starts, triangulate = [], smoother._initial_landmarks
     smoother._initial_landmarks = lambda T, z: starts.append(triangulate(T, z)[0]) or triangulate(T, z)
