@@ -91,6 +91,18 @@ def run_all(loaded: dict[str, Dataset], runs: dict[str, dict[str, tuple[str, con
     return results
 
 
+def fit_all(loaded: dict[str, Dataset], cfg: config_mod.RunConfig, jobs: int) -> dict[str, calibrate.Calibration]:
+    """Each dataset's noise fitted from its own data (as `vislam calibrate`), here when ``jobs`` is 1, else
+    in spawned processes, ``jobs`` at a time (the fits are independent)."""
+    settings = calibrate.settings(cfg)
+    if jobs == 1 or len(loaded) == 1:
+        return {name: calibrate.fit([ds], cfg.noise, settings) for name, ds in loaded.items()}
+    ctx = multiprocessing.get_context("spawn")
+    with futures.ProcessPoolExecutor(max_workers=min(jobs, len(loaded)), mp_context=ctx) as pool:
+        todo = {name: pool.submit(calibrate.fit, [ds], cfg.noise, settings, False) for name, ds in loaded.items()}
+        return {name: fut.result() for name, fut in todo.items()}
+
+
 def finished(results: dict) -> dict[str, runner.RunResult]:
     """The runs that went to the end (not a user's estimator that failed)."""
     return {b: r for b, r in results.items() if isinstance(r, runner.RunResult) and not r.failed}
@@ -286,8 +298,8 @@ def bench(loaded: Sequence[Dataset], cfg: config_mod.RunConfig, out: Path, jobs:
     made = provenance.describe(argv)  # the code as it is when the runs start
     configs, fits = {name: cfg for name in by_name}, {}
     if calibrate_noise:
-        for name, dataset in by_name.items():  # the noise of each dataset fitted from its own data
-            fits[name] = calibrate.fit([dataset], cfg.noise, calibrate.settings(cfg))
+        fits = fit_all(by_name, cfg, jobs)
+        for name in by_name:
             configs[name] = calibrate.apply(cfg, fits[name])
             print(f"{name}: " + calibrate.describe(fits[name]).replace("\n", "\n  "))
     runs = {name: bench_runs(configs[name], estimator) for name in by_name}  # label -> (backend, config), per dataset

@@ -173,3 +173,24 @@ def test_the_scoreboard_script_refuses_a_document_without_its_markers(bench_dir,
     assert _scoreboard_script().main([str(bench_dir), "--doc", str(doc)]) == 2
     assert "no '<!-- scoreboard:calibrated -->'" in capsys.readouterr().err and doc.read_text() == "# Experiments\n"
 
+
+
+def test_the_fits_of_several_datasets_run_in_parallel_as_they_run_here():
+    """`bench --calibrate --jobs N` fits the datasets in N processes: each fit is the one made here (to the
+    last digits a process's floating-point reductions may change)."""
+    import dataclasses
+
+    from vislam.bench import config, harness
+
+    small = datasets.load("synthetic-small")
+    loaded = {"first": dataclasses.replace(small.select(max_frames=60), name="first"),
+              "later": dataclasses.replace(small.select(frame_range=(40, 110)), name="later")}
+    cfg = config.resolve()
+    parallel, here = harness.fit_all(loaded, cfg, jobs=2), harness.fit_all(loaded, cfg, jobs=1)
+    assert list(parallel) == list(loaded)
+    for name in loaded:
+        a, b = parallel[name], here[name]
+        assert (a.iterations, a.right_sigma_ratio, a.robust_kernel) == (b.iterations, b.right_sigma_ratio, b.robust_kernel)
+        for field in ("process_noise", "pixel_sigma", "velocity_bias"):
+            np.testing.assert_allclose(getattr(a.noise, field), getattr(b.noise, field), rtol=1e-9, atol=1e-15)
+    assert parallel["first"].noise != parallel["later"].noise  # each from its own data
