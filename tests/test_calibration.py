@@ -344,19 +344,32 @@ def test_the_smoother_weighs_every_sighting_after_a_landmarks_first_as_tracked()
 
 @pytest.mark.parametrize("seed", [0] + [pytest.param(seed, marks=pytest.mark.slow) for seed in (1, 2)])
 def test_the_forward_speeds_bias_is_left_to_the_scale_it_cannot_be_told_from(seed):
-    """A drive with no velocity bias but a baseline 2% longer than the camera model's (a stereo depth
-    scale error): fitting the forward speed's bias too, the fit explains the scale as a bias of about
-    2% of the speed (the residuals are the same); the default leaves it at 0 and the other axes near 0."""
+    """The generator's small drive (a forward velocity bias ``b``) seen through a camera model whose
+    baseline is 2% longer than the data's (a stereo depth-scale error ``s = 0.02``): the vision's motion is
+    ``1 + s`` times the true one, the residual a velocity bias of ``b - s v`` leaves at speed ``v``. Fitting
+    the forward speed's bias too, the fit finds that (``v`` the median speed); the default leaves it at 0.
+    The lateral and vertical biases (0 in the drive) are near 0 either way. Each within 4 standard
+    errors ``sqrt(q / (tau r))`` of the fitted value (the mean of ``r`` steps, as in
+    `test_calibration_recovers_the_noise_of_synthetic_drives`: 4 keep the 15 checks of 3 seeds from a
+    false alarm with probability > 99.9%)."""
     import dataclasses as dc
 
     from vislam.core.camera import StereoCamera
 
-    drive = synthetic.generate(synthetic.preset("small", seed=seed))
+    cfg = synthetic.preset("small", seed=seed)
+    drive = synthetic.generate(cfg)
     cam = drive.camera
     long_baseline = dc.replace(drive, camera=StereoCamera(cam.fsu, cam.fsv, cam.cu, cam.cv, cam.baseline * 1.02, cam.cam_T_imu))
-    speed = float(np.median(drive.velocities[:, 0]))
-    every = calibrate([long_baseline], NoiseModel(), CalibrationConfig(velocity_bias_axes=(True,) * 6, fit_right_sigma_ratio=False))
-    assert abs(every.noise.velocity_bias[0] + 0.02 * speed) < 0.01 * speed, (every.noise.velocity_bias, speed)
-    default = calibrate([long_baseline], NoiseModel(), CalibrationConfig(fit_right_sigma_ratio=False))
-    assert default.noise.velocity_bias[0] == 0.0
-    assert np.all(np.abs(default.noise.velocity_bias[1:3]) < 0.005 * speed)
+    speed, tau = float(np.median(drive.velocities[:, 0])), 1.0 / cfg.rate_hz
+
+    def fitted(axes):
+        cal = calibrate([long_baseline], NoiseModel(), CalibrationConfig(velocity_bias_axes=axes, fit_right_sigma_ratio=False))
+        r = np.array([cal.redundancy[c] for c in ("q_px", "q_py", "q_pz")])
+        return np.array(cal.noise.velocity_bias[:3]), np.sqrt(np.array(cal.noise.process_noise[:3]) / (tau * r))
+
+    every, se = fitted((True,) * 6)
+    expected = np.array([cfg.velocity_bias[0] - 0.02 * speed, 0.0, 0.0])
+    np.testing.assert_array_less(np.abs(every - expected), 4 * se)
+    default, se = fitted((False,) + (True,) * 5)
+    assert default[0] == 0.0
+    np.testing.assert_array_less(np.abs(default[1:]), 4 * se[1:])
