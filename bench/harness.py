@@ -142,19 +142,9 @@ def backend_metrics(dataset: Dataset, result: runner.RunResult | plugin.Estimato
     if isinstance(result, plugin.EstimatorFailed):
         return {**dict.fromkeys(ROW_KEYS), "failed": {"frame": result.frame, "error": result.error}}
     est = result.estimate
-    out = {
-        **dict.fromkeys(ROW_KEYS),
-        "runtime_s": result.runtime_s,
-        "frame_ms": runner.frame_ms(result.frame_seconds),
-        "scaling": runner.scaling(result.frame_seconds, result.frame_rss_mb),
-        "real_time_factor": dataset.duration / result.runtime_s if result.runtime_s > 0 else None,
-        "peak_rss_mb": result.peak_rss_mb,
-        "landmarks": int(len(est.landmark_ids)),
-        "frame_failures": result.frame_failures,
-        "stats": est.stats,
-    }
+    out = {**dict.fromkeys(ROW_KEYS), **runner.timing(dataset, result)}
     if result.failed:
-        return {**out, "real_time_factor": None, "failed": result.failed}
+        return {**out, "failed": result.failed}
     if "nis" in est.per_frame and est.per_frame["nis_dof"].sum():
         # NIS per degree of freedom over the drive: 1 for a filter whose innovations match its covariance
         out["nis_per_dof"] = float(est.per_frame["nis"].sum() / est.per_frame["nis_dof"].sum())

@@ -188,22 +188,29 @@ def frame_ms(seconds: np.ndarray) -> dict:
     return {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "max": float(ms.max())}
 
 
-def run_summary(dataset: Dataset, result: RunResult, config: RunConfig) -> dict:
-    """The run record, ``<label>_run.json``; a failed plugin's has ``"failed"`` and its times of the frames it processed."""
-    est = result.estimate
-    out = {
-        "dataset": dataset.statistics(),
-        "backend": result.backend,
-        "label": result.label,
-        "mode": config.ekf.mode if result.backend == "ekf" else result.backend,
+def timing(dataset: Dataset, result: RunResult) -> dict:
+    """What a run's record and its bench row share: its times, memory, landmarks and counters (a failed
+    plugin's of the frames it processed, and no real-time factor)."""
+    return {
         "runtime_s": result.runtime_s,
         "frame_ms": frame_ms(result.frame_seconds),
         "scaling": scaling(result.frame_seconds, result.frame_rss_mb),
         "real_time_factor": dataset.duration / result.runtime_s if result.runtime_s > 0 and not result.failed else None,
         "peak_rss_mb": result.peak_rss_mb,
         "frame_failures": result.frame_failures,
-        "landmarks": int(len(est.landmark_ids)),
-        "stats": est.stats,
+        "landmarks": int(len(result.estimate.landmark_ids)),
+        "stats": result.estimate.stats,
+    }
+
+
+def run_summary(dataset: Dataset, result: RunResult, config: RunConfig) -> dict:
+    """The run record, ``<label>_run.json``; a failed plugin's has ``"failed"`` and its times of the frames it processed."""
+    out = {
+        "dataset": dataset.statistics(),
+        "backend": result.backend,
+        "label": result.label,
+        "mode": config.ekf.mode if result.backend == "ekf" else result.backend,
+        **timing(dataset, result),
         "config": as_dict(config),
     }
     if result.failed:

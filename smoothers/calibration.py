@@ -397,8 +397,7 @@ def _select_right_sigma_ratio(windows: list[_Window], noise: NoiseModel, config:
         return RightSigmaChoice(1.0, {}, {}, int(squares.shape[1]))
     mean = squares.mean(axis=1)
     best = int(np.argmin(mean))
-    se = np.array([np.std(squares[i] - squares[best], ddof=1) / np.sqrt(squares.shape[1]) if squares.shape[1] > 1 else 0.0
-                   for i in range(len(candidates))])
+    se = np.std(squares - squares[best], axis=1, ddof=1) / np.sqrt(squares.shape[1])  # (MIN_STEPS of them at least)
     chosen = next(i for i in range(len(candidates)) if mean[i] - mean[best] <= se[i])
     return RightSigmaChoice(float(candidates[chosen]), dict(zip(map(float, candidates), mean.tolist())),
                             dict(zip(map(float, candidates), se.tolist())), int(squares.shape[1]))
