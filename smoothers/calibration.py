@@ -42,6 +42,15 @@ reckoning by the vision's scale error (0036: 0.25 m/s). The other axes have no s
 vehicle's lateral and vertical velocities are near zero, so a scale error makes no residual there,
 and rotation is scale-free.
 
+For the same reason the forward process noise is fitted with a depth scale per window as a nuisance
+(``forward_depth_scale``): the scale error ``s`` of a window puts ``s x_k`` into the studentised forward
+between residual of its step ``k``, with ``x_k = v_k sqrt(tau_k / q_px)`` (the whitened forward motion
+the velocities measure). Left in, it is read as forward velocity noise: on the upstream drives about
+two thirds of the fitted ``q_px``, so that the smoother then lets the vision's scale pull the forward
+motion. Each window's ``s`` is the L1 fit of ``t_k = s x_k`` (the median of ``t_k / x_k`` weighted by
+``|x_k|``: the tracks' outliers do not move it), its ``t_k - s x_k`` times ``sqrt(n / (n - 1))`` (the
+degree of freedom it takes) are what the scale is taken from, and the window's redundancy loses one.
+
 The smoother's robust kernel is chosen by the asymptotic variance it would give on these residuals
 (Huber 1964; Hampel et al., *Robust Statistics*, 1986, 4.2): an M-estimator with the radial weight
 ``w(r)`` of the whitened 3-vector ``e`` (``psi(e) = w(|e|) e``) has, for isotropic ``e``, the
@@ -102,6 +111,7 @@ class CalibrationConfig:
     fit_right_sigma_ratio: bool = True  # choose right_sigma_ratio first (`select_right_sigma_ratio`)
     # The axes [v; w] of the velocity bias the fit estimates (module docstring): not the forward speed's.
     velocity_bias_axes: tuple[bool, ...] = (False, True, True, True, True, True)
+    forward_depth_scale: bool = True  # a depth scale per window, a nuisance of the forward process noise's fit
     lm_iterations: int = 30
 
     def __post_init__(self):
@@ -306,7 +316,8 @@ def _leverages(gfg: gtsam.GaussianFactorGraph, rows: int) -> tuple[np.ndarray, n
 
 def _studentised(w: _Window, noise: NoiseModel, cfg: CalibrationConfig):
     """Solve one window; its between residuals (n-1, 6) in our axis order with their leverages, the
-    between residuals in per-second units, and the stereo residuals (3 n,) with leverages."""
+    between residuals in per-second units, the whitened forward motion ``x`` (n-1,) of each step (the
+    residual a unit depth scale error makes, module docstring), and the stereo residuals (3 n,) with leverages."""
     g, initial = _graph(w, noise, cfg.huber_k, cfg.right_sigma_ratio)
     sol = factors.solve_batch(g, initial, "lm", cfg.lm_iterations, 1e-6, 1e-9)
     w.values = sol
@@ -319,7 +330,9 @@ def _studentised(w: _Window, noise: NoiseModel, cfg: CalibrationConfig):
     # the residual per second, -r sqrt(tau q) / tau: GTSAM's error is Local(measured, X1^-1 X2), the
     # visual motion less the measured one, which a velocity bias b makes -tau b
     per_second = -rb * np.sqrt(np.asarray(noise.process_noise) / tau[:, None])
-    return rb, hb, per_second, r[6 + 6 * nb:], h[6 + 6 * nb:], unweighted(r[6 + 6 * nb:], cfg.huber_k)
+    forward = np.array([noise.corrected(v)[0] for v in w.dataset.velocities[w.start: w.stop - 1]])
+    x = forward * np.sqrt(tau / noise.process_noise[0])
+    return rb, hb, per_second, x, r[6 + 6 * nb:], h[6 + 6 * nb:], unweighted(r[6 + 6 * nb:], cfg.huber_k)
 
 
 RIGHT_SIGMA_RATIOS = (1.0, 3.0, 10.0, 30.0)  # the candidates of `select_right_sigma_ratio`, a factor ~3 apart
@@ -403,6 +416,25 @@ def _select_right_sigma_ratio(windows: list[_Window], noise: NoiseModel, config:
                             dict(zip(map(float, candidates), se.tolist())), int(squares.shape[1]))
 
 
+def without_depth_scale(t: np.ndarray, x: np.ndarray, window: np.ndarray) -> tuple[np.ndarray, int]:
+    """The studentised forward residuals ``t`` less each window's depth scale (module docstring): per
+    window with 3 or more steps, ``(t - s x) sqrt(n / (n - 1))`` with ``s`` the median of ``t / x``
+    weighted by ``|x|`` (the L1 fit of ``t = s x``); and the number of scales fitted."""
+    out, fitted = t.astype(float).copy(), 0
+    for k in np.unique(window):
+        sel = np.flatnonzero((window == k) & (x != 0))
+        n = sel.size
+        if n < 3:
+            continue
+        ratio = t[sel] / x[sel]
+        order = np.argsort(ratio)
+        weight = np.cumsum(np.abs(x[sel])[order])
+        s = ratio[order][np.searchsorted(weight, 0.5 * weight[-1])]
+        out[sel] = (t[sel] - s * x[sel]) * np.sqrt(n / (n - 1))
+        fitted += 1
+    return out, fitted
+
+
 def unweighted(r: np.ndarray, k: float) -> np.ndarray:
     """The stereo residuals (3 n,) without Huber's weight. GTSAM whitens a robust factor's rows by
     ``sqrt(w)`` with ``w = min(1, k / |e|)`` of its whitened 3-vector ``e``, so the weighted norm is
@@ -452,6 +484,8 @@ class _Residuals:
     between: np.ndarray  # (n, 6) whitened between residuals, our axis order
     between_leverage: np.ndarray  # (n, 6)
     per_second: np.ndarray  # (n, 6) the same residuals in velocity units (bias estimate)
+    forward_motion: np.ndarray  # (n,) whitened forward motion of each step (the depth scale's regressor)
+    window: np.ndarray  # (n,) the window of each step
     pixel: np.ndarray  # (m,) whitened stereo residual components
     pixel_leverage: np.ndarray  # (m,)
     pixel_unweighted: np.ndarray  # (m,) the same without the Huber weight (the kernel choice)
@@ -465,9 +499,10 @@ class _Residuals:
 def _solve_windows(windows: list[_Window], noise: NoiseModel, config: CalibrationConfig, progress) -> tuple[_Residuals | None, int]:
     """Every window solved with ``noise``; the pooled residuals and the number of windows that failed."""
     parts, failed = [], 0
-    for w in windows:
+    for index, w in enumerate(windows):
         try:
-            parts.append(_studentised(w, noise, config))
+            rb, hb, per_second, x, *stereo = _studentised(w, noise, config)
+            parts.append((rb, hb, per_second, x, np.full(len(x), index), *stereo))
         except (RuntimeError, np.linalg.LinAlgError):  # an indeterminate window: left out this iteration
             failed += 1
             w.values = None
@@ -509,7 +544,11 @@ def calibrate(datasets: list[Dataset], noise: NoiseModel = NoiseModel(), config:
         for a in range(6):
             use = res.between_leverage[:, a] < config.max_leverage
             if identifiable[COMPONENTS[a]] and np.any(use):
-                scale[a] = robust_scale(res.between[use, a] / np.sqrt(1 - res.between_leverage[use, a]))
+                t = res.between[use, a] / np.sqrt(1 - res.between_leverage[use, a])
+                if a == 0 and config.forward_depth_scale:
+                    t, scales = without_depth_scale(t, res.forward_motion[use], res.window[use])
+                    redundancy["q_px"] -= scales
+                scale[a] = robust_scale(t)
                 if config.fit_velocity_bias and config.velocity_bias_axes[a]:
                     step_bias[a] = float(np.median(res.per_second[use, a]))
         use = res.pixel_leverage < config.max_leverage

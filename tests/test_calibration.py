@@ -373,3 +373,53 @@ def test_the_forward_speeds_bias_is_left_to_the_scale_it_cannot_be_told_from(see
     default, se = fitted((False,) + (True,) * 5)
     assert default[0] == 0.0
     np.testing.assert_array_less(np.abs(default[1:]), 4 * se[1:])
+
+
+def test_without_depth_scale_takes_each_windows_scale_out_and_ignores_outliers():
+    """Noise-free residuals ``t = s_w x`` with a different ``s_w`` per window and two gross outliers in
+    the first: the L1 fit finds each ``s_w`` exactly (the weighted median), so every other residual
+    comes out 0 and each outlier keeps its excess, times ``sqrt(n / (n - 1))``. A window of two
+    steps (too few) and steps at rest (``x = 0``) are left as they are."""
+    from vislam.smoothers.calibration import without_depth_scale
+
+    rng = np.random.default_rng(0)
+    x = rng.uniform(1.0, 3.0, 25)
+    window = np.repeat([0, 1, 2], [12, 11, 2])
+    t = np.array([0.3, -0.1, 0.5])[window] * x
+    t[[2, 7]] += [40.0, -25.0]
+    x[20], t[20] = 0.0, 0.7
+    out, fitted = without_depth_scale(t, x, window)
+    assert fitted == 2
+    expected = np.zeros(25)
+    expected[[2, 7]] = np.array([40.0, -25.0]) * np.sqrt(12 / 11)
+    expected[20], expected[23:] = 0.7, t[23:]
+    np.testing.assert_allclose(out, expected, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", [0] + [pytest.param(seed, marks=pytest.mark.slow) for seed in (1, 2)])
+def test_the_forward_process_noise_is_fitted_apart_from_the_visions_depth_scale(seed):
+    """The small drive seen through a baseline 2% longer than the data's (a depth-scale error, as in
+    `test_the_forward_speeds_bias_is_left_to_the_scale_it_cannot_be_told_from`): with a depth scale per
+    window, the fitted forward process noise is the velocities' own, within 4 standard errors
+    ``sqrt(2 / r)`` of a variance with redundancy ``r`` (3 seeds: a false alarm below 0.1%, as in
+    `test_calibration_recovers_the_noise_of_synthetic_drives`). Without it, the scale error is read as
+    forward velocity noise and the fit lands beyond those bounds (the test of the test)."""
+    import dataclasses as dc
+
+    from vislam.core.camera import StereoCamera
+
+    cfg = synthetic.preset("small", seed=seed)
+    drive = synthetic.generate(cfg)
+    cam = drive.camera
+    long_baseline = dc.replace(drive, camera=StereoCamera(cam.fsu, cam.fsv, cam.cu, cam.cv, cam.baseline * 1.02, cam.cam_T_imu))
+    true_q = cfg.velocity_noise_density[0] ** 2
+
+    def fitted(depth_scale):
+        cal = calibrate([long_baseline], NoiseModel(), CalibrationConfig(forward_depth_scale=depth_scale, fit_right_sigma_ratio=False))
+        assert cal.converged
+        return cal.noise.process_noise[0] / true_q, 4 * np.sqrt(2 / cal.redundancy["q_px"])
+
+    ratio, bound = fitted(True)
+    assert abs(ratio - 1) < bound, (ratio, bound)
+    ratio, bound = fitted(False)
+    assert ratio - 1 > bound, (ratio, bound)
