@@ -47,8 +47,9 @@ def fit(loaded: list[Dataset], noise: NoiseModel, config: CalibrationConfig, pro
 def describe(result: Calibration) -> str:
     """What was fitted, and whether the fit converged and every value was identifiable."""
     n = result.noise
+    scales = f"; q_px apart from a depth scale in each of {result.depth_scales} windows" if result.depth_scales else ""
     lines = [
-        f"process_noise = {toml_value(tuple(float(f'{v:.4g}') for v in n.process_noise))}  # [dp; dtheta], m^2/s and rad^2/s",
+        f"process_noise = {toml_value(tuple(float(f'{v:.4g}') for v in n.process_noise))}  # [dp; dtheta], m^2/s and rad^2/s{scales}",
         f"pixel_sigma   = {n.pixel_sigma:.4g}  # px",
     ]
     if any(n.velocity_bias):

@@ -142,6 +142,7 @@ class Calibration:
     tail_components: int = 0  # the components behind outlier_fraction and kernel_variance
     kernel_variance: dict[str, float] = field(default_factory=dict)  # asymptotic V per kernel (module docstring)
     right_sigma: RightSigmaChoice | None = None  # `select_right_sigma_ratio`'s choice (fit_right_sigma_ratio)
+    depth_scales: int = 0  # windows whose depth scale was taken out of q_px's residuals (forward_depth_scale), last iteration
 
     @property
     def right_sigma_ratio(self) -> float:
@@ -161,7 +162,7 @@ class Calibration:
             "windows_failed": self.windows_failed, "observations": self.observations,
             "outlier_fraction": self.outlier_fraction, "tail_components": self.tail_components,
             "kernel_variance": self.kernel_variance, "robust_kernel": self.robust_kernel, "history": self.history,
-            "right_sigma_ratio": self.right_sigma_ratio,
+            "right_sigma_ratio": self.right_sigma_ratio, "depth_scales": self.depth_scales,
             "right_sigma_mean_square_m2": None if self.right_sigma is None else self.right_sigma.mean_square,
         }
 
@@ -530,6 +531,7 @@ def calibrate(datasets: list[Dataset], noise: NoiseModel = NoiseModel(), config:
     history, converged, failed = [], False, 0
     redundancy, identifiable = {}, {c: False for c in COMPONENTS}
     tail = np.zeros(0)
+    depth_scales = 0
     iteration = 0
     gain, last_step = np.ones(13), np.zeros(13)  # per log-scale (7) and bias (6) step: the share applied
     for iteration in range(1, config.max_iterations + 1):
@@ -546,8 +548,8 @@ def calibrate(datasets: list[Dataset], noise: NoiseModel = NoiseModel(), config:
             if identifiable[COMPONENTS[a]] and np.any(use):
                 t = res.between[use, a] / np.sqrt(1 - res.between_leverage[use, a])
                 if a == 0 and config.forward_depth_scale:
-                    t, scales = without_depth_scale(t, res.forward_motion[use], res.window[use])
-                    redundancy["q_px"] -= scales
+                    t, depth_scales = without_depth_scale(t, res.forward_motion[use], res.window[use])
+                    redundancy["q_px"] -= depth_scales
                 scale[a] = robust_scale(t)
                 if config.fit_velocity_bias and config.velocity_bias_axes[a]:
                     step_bias[a] = float(np.median(res.per_second[use, a]))
@@ -591,7 +593,7 @@ def calibrate(datasets: list[Dataset], noise: NoiseModel = NoiseModel(), config:
         variance = {name: asymptotic_variance(*kernel_weights(name, r, config.huber_k), r) for name in ROBUST_KERNELS}
     return Calibration(fitted, converged, iteration, redundancy, identifiable, history, len(windows), failed,
                        int(sum(w.ids.size for w in windows)), float(np.mean(np.abs(tail) > TAIL)) if n else 0.0, n,
-                       variance, right_sigma)
+                       variance, right_sigma, depth_scales)
 
 
 def kernel_weights(kernel: str, r: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:

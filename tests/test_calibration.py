@@ -209,6 +209,7 @@ def test_cli_calibrate_writes_a_config_that_run_takes(tmp_path, capsys):
     fitted = [line for line in out.read_text().splitlines() if line.startswith("pixel_sigma")][0]
     assert fitted in dumped
     assert 'robust_kernel = "huber"' in out.read_text() and "asymptotic variance" in text  # the kernel choice
+    assert "q_px apart from a depth scale in each of 3 windows" in text  # 120 frames in windows of 40
     assert main(["calibrate", "synthetic-small", "--out", str(out), "--truth", str(out)]) == 2
 
 
@@ -416,7 +417,7 @@ def test_the_forward_process_noise_is_fitted_apart_from_the_visions_depth_scale(
 
     def fitted(depth_scale):
         cal = calibrate([long_baseline], NoiseModel(), CalibrationConfig(forward_depth_scale=depth_scale, fit_right_sigma_ratio=False))
-        assert cal.converged
+        assert cal.converged and cal.depth_scales == (cal.windows if depth_scale else 0)
         return cal.noise.process_noise[0] / true_q, 4 * np.sqrt(2 / cal.redundancy["q_px"])
 
     ratio, bound = fitted(True)
