@@ -45,8 +45,8 @@ and rotation is scale-free.
 For the same reason the forward process noise is fitted with a depth scale per window as a nuisance
 (``forward_depth_scale``): the scale error ``s`` of a window puts ``s x_k`` into the studentised forward
 between residual of its step ``k``, with ``x_k = v_k sqrt(tau_k / q_px)`` (the whitened forward motion
-the velocities measure). Left in, it is read as forward velocity noise: on the upstream drives about
-two thirds of the fitted ``q_px``, so that the smoother then lets the vision's scale pull the forward
+the velocities measure). Left in, it is read as forward velocity noise: two thirds of the fitted
+``q_px`` on the upstream drive 0036 and four fifths on 0001 (none on 0095), so that the smoother then lets the vision's scale pull the forward
 motion. Each window's ``s`` is the L1 fit of ``t_k = s x_k`` (the median of ``t_k / x_k`` weighted by
 ``|x_k|``: the tracks' outliers do not move it), its ``t_k - s x_k`` times ``sqrt(n / (n - 1))`` (the
 degree of freedom it takes) are what the scale is taken from, and the window's redundancy loses one.
@@ -331,8 +331,7 @@ def _studentised(w: _Window, noise: NoiseModel, cfg: CalibrationConfig):
     # the residual per second, -r sqrt(tau q) / tau: GTSAM's error is Local(measured, X1^-1 X2), the
     # visual motion less the measured one, which a velocity bias b makes -tau b
     per_second = -rb * np.sqrt(np.asarray(noise.process_noise) / tau[:, None])
-    forward = np.array([noise.corrected(v)[0] for v in w.dataset.velocities[w.start: w.stop - 1]])
-    x = forward * np.sqrt(tau / noise.process_noise[0])
+    x = noise.corrected(w.dataset.velocities[w.start: w.stop - 1])[:, 0] * np.sqrt(tau / noise.process_noise[0])
     return rb, hb, per_second, x, r[6 + 6 * nb:], h[6 + 6 * nb:], unweighted(r[6 + 6 * nb:], cfg.huber_k)
 
 
