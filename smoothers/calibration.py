@@ -46,10 +46,11 @@ For the same reason the forward process noise is fitted with a depth scale per w
 (``forward_depth_scale``): the scale error ``s`` of a window puts ``s x_k`` into the studentised forward
 between residual of its step ``k``, with ``x_k = v_k sqrt(tau_k / q_px)`` (the whitened forward motion
 the velocities measure). Left in, it is read as forward velocity noise: two thirds of the fitted
-``q_px`` on the upstream drive 0036 and four fifths on 0001 (none on 0095), so that the smoother then lets the vision's scale pull the forward
-motion. Each window's ``s`` is the L1 fit of ``t_k = s x_k`` (the median of ``t_k / x_k`` weighted by
-``|x_k|``: the tracks' outliers do not move it), its ``t_k - s x_k`` times ``sqrt(n / (n - 1))`` (the
-degree of freedom it takes) are what the scale is taken from, and the window's redundancy loses one.
+``q_px`` on the upstream drive 0036 and four fifths on 0001 (none on 0095), so that the smoother then
+lets the vision's scale pull the forward motion. Each window's ``s`` is the L1 fit of ``t_k = s x_k``
+(the median of ``t_k / x_k`` weighted by ``|x_k|``: the tracks' outliers do not move it), its
+``t_k - s x_k`` times ``sqrt(n / (n - 1))`` (the degree of freedom it takes) are what the scale is
+taken from, and the window's redundancy loses one.
 
 The smoother's robust kernel is chosen by the asymptotic variance it would give on these residuals
 (Huber 1964; Hampel et al., *Robust Statistics*, 1986, 4.2): an M-estimator with the radial weight

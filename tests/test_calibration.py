@@ -343,6 +343,12 @@ def test_the_smoother_weighs_every_sighting_after_a_landmarks_first_as_tracked()
     assert np.count_nonzero(np.isclose(ratio, 1.0)) == smoother.stats["landmarks_added"]
 
 
+def with_baseline(drive, factor):
+    """``drive`` seen through a camera model whose baseline is ``factor`` times the data's (a stereo
+    depth-scale error ``factor - 1``)."""
+    return dataclasses.replace(drive, camera=dataclasses.replace(drive.camera, baseline=drive.camera.baseline * factor))
+
+
 @pytest.mark.parametrize("seed", [0] + [pytest.param(seed, marks=pytest.mark.slow) for seed in (1, 2)])
 def test_the_forward_speeds_bias_is_left_to_the_scale_it_cannot_be_told_from(seed):
     """The generator's small drive (a forward velocity bias ``b``) seen through a camera model whose
@@ -353,14 +359,9 @@ def test_the_forward_speeds_bias_is_left_to_the_scale_it_cannot_be_told_from(see
     errors ``sqrt(q / (tau r))`` of the fitted value (the mean of ``r`` steps, as in
     `test_calibration_recovers_the_noise_of_synthetic_drives`: 4 keep the 15 checks of 3 seeds from a
     false alarm with probability > 99.9%)."""
-    import dataclasses as dc
-
-    from vislam.core.camera import StereoCamera
-
     cfg = synthetic.preset("small", seed=seed)
     drive = synthetic.generate(cfg)
-    cam = drive.camera
-    long_baseline = dc.replace(drive, camera=StereoCamera(cam.fsu, cam.fsv, cam.cu, cam.cv, cam.baseline * 1.02, cam.cam_T_imu))
+    long_baseline = with_baseline(drive, 1.02)
     speed, tau = float(np.median(drive.velocities[:, 0])), 1.0 / cfg.rate_hz
 
     def fitted(axes):
@@ -405,14 +406,9 @@ def test_the_forward_process_noise_is_fitted_apart_from_the_visions_depth_scale(
     ``sqrt(2 / r)`` of a variance with redundancy ``r`` (3 seeds: a false alarm below 0.1%, as in
     `test_calibration_recovers_the_noise_of_synthetic_drives`). Without it, the scale error is read as
     forward velocity noise and the fit lands beyond those bounds (the test of the test)."""
-    import dataclasses as dc
-
-    from vislam.core.camera import StereoCamera
-
     cfg = synthetic.preset("small", seed=seed)
     drive = synthetic.generate(cfg)
-    cam = drive.camera
-    long_baseline = dc.replace(drive, camera=StereoCamera(cam.fsu, cam.fsv, cam.cu, cam.cv, cam.baseline * 1.02, cam.cam_T_imu))
+    long_baseline = with_baseline(drive, 1.02)
     true_q = cfg.velocity_noise_density[0] ** 2
 
     def fitted(depth_scale):
