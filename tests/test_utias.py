@@ -1,6 +1,8 @@
 """The upstream layout (`vislam.core.datasets.utias`, CRV 2015 ``*_sync_KLT.mat``): the small synthetic
 drive written in it independently of the loader (scipy's ``savemat``), bad input, the real drives."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from helpers import dense, real_file
@@ -9,7 +11,9 @@ from vislam.bench import config, metrics, runner
 from vislam.bench.cli import main
 from vislam.core import datasets
 from vislam.core.datasets import DatasetError
+from vislam.core.estimation import NoiseModel
 from vislam.core.se3 import so3_log
+from vislam.smoothers import calibration
 
 EXTRA = 7  # the upstream velocities and truth run past the tracked frames
 
@@ -24,7 +28,8 @@ def upstream_arrays(ds, truth=True):
         "y_k_j": np.transpose(dense(ds), (0, 2, 1)), "t": ds.timestamps[None, :].copy(),
         "v_vk_vk_i": pad(ds.velocities[:, :3].T), "w_vk_vk_i": pad(ds.velocities[:, 3:].T),
         "fu": np.array([[cam.fsu]]), "fv": np.array([[cam.fsv]]), "cu": np.array([[cam.cu]]), "cv": np.array([[cam.cv]]),
-        "b": np.array([[cam.baseline]]), "C_c_v": cam.cam_T_imu[:3, :3], "rho_v_c_v": cam.cam_T_imu[:3, 3:],
+        "b": np.array([[cam.baseline]]), "C_c_v": cam.cam_T_imu[:3, :3],
+        "rho_v_c_v": cam.imu_T_cam[:3, 3:],  # the camera's position in the vehicle frame
     }
     if truth:
         arrays["r_i_vk_i"] = pad(world_T_imu[:, :3, 3].T)
@@ -124,3 +129,33 @@ def test_the_upstream_drives_load_with_their_truth(name, capsys):
     assert metrics.armse(dead[:scored], ds.gt_world_T_imu[:scored]) == pytest.approx(imu_only, rel=0.1)
     assert main(["datasets", "--check", str(path)]) == 0
     assert "extrinsic agrees with the gyro" in capsys.readouterr().out
+    # The left camera sits where KITTI's own calibration (calib_imu_to_velo, calib_velo_to_cam of
+    # 2011_09_26) puts it: 1.08 m ahead of the GPS/INS unit, 0.32 m right of it and 0.72 m above it.
+    np.testing.assert_allclose(ds.camera.imu_T_cam[:3, 3], [1.08, -0.32, 0.72], atol=0.03)
+
+
+def test_the_upstream_lever_arm_is_the_one_the_vision_agrees_with():
+    """``rho_v_c_v`` read as the camera's position in the vehicle frame against the course files' reading
+    (the same numbers as ``cam_T_imu``'s translation; utias.py's docstring). A lever arm ``d`` off moves the
+    camera by ``w x d`` more than the velocities say, so only turns tell the readings apart: on 0036
+    (84 degrees of net yaw; the other two drives turn by under 20) each step's vision-only translation
+    (the windows of `select_right_sigma_ratio`, default noise, uR's sigma x10 in tracked sightings) is
+    compared with the velocities', and the mean squared error, paired over the same 244 steps, must be
+    smaller with the loader's reading by more than 2 standard errors of the paired difference (measured:
+    39.4 against 44.6 cm^2, 2.2 standard errors)."""
+    ds = datasets.load(real_file("utias/2011_09_26_drive_0036_sync_KLT.mat"))
+    cam_T_imu = ds.camera.cam_T_imu.copy()
+    cam_T_imu[:3, 3] = ds.camera.imu_T_cam[:3, 3]
+    other = dataclasses.replace(ds, camera=dataclasses.replace(ds.camera, cam_T_imu=cam_T_imu))
+    noise, cfg = NoiseModel(), calibration.CalibrationConfig()
+
+    def squared_errors(dataset):
+        out = []
+        for w in calibration._windows(dataset, noise, cfg.window):
+            steps, measured = calibration._counted_steps(w, noise)
+            out.append(np.sum((calibration._vision_steps(w, noise, cfg, 10.0, steps) - measured) ** 2, axis=1))
+        return np.concatenate(out)
+
+    diff = squared_errors(other) - squared_errors(ds)
+    assert diff.size > 200
+    assert diff.mean() > 2 * diff.std(ddof=1) / np.sqrt(diff.size)

@@ -2,8 +2,14 @@
 
 Stereo pixels ``y_k_j`` (4, T, M), frames first; image times ``t`` (1, T); the vehicle's velocities
 ``v_vk_vk_i``, ``w_vk_vk_i`` (3, N >= T) in its own frame (x forward, y left, z up) for the whole drive,
-of which frame k's are column k; intrinsics ``fu fv cu cv b``; the extrinsic ``cam_T_imu = [C_c_v,
-rho_v_c_v]``, mapped as in the course files that derive from it. Where the file has them, the truth
+of which frame k's are column k; intrinsics ``fu fv cu cv b``; the extrinsic ``C_c_v`` (vehicle to camera
+rotation) and ``rho_v_c_v`` (the camera's position in the vehicle frame, Barfoot's ``rho_v^{cv}``: the
+paper's MSCKF sets ``camera.p_C_I = rho_v_c_v``, "camera position in IMU frame"), so that
+``cam_T_imu = [C_c_v, -C_c_v rho_v_c_v]``. Read as ``[C_c_v, rho_v_c_v]``, as the course files that
+derive from it store their ``cam_T_imu``, it would put KITTI's left camera 0.73 m behind and 1.08 m
+left of the GPS/INS unit instead of 1.08 m ahead, 0.31 m right and 0.73 m above it (KITTI's
+calibration: the camera ~0.27 m ahead of the Velodyne, the unit 0.81 m behind and 0.80 m below it),
+a lever arm off by 2.5 m that the vision feels in every turn. Where the file has them, the truth
 ``r_i_vk_i`` (the vehicle's position) and ``theta_vk_i`` (its orientation, ``world_R_vehicle =
 exp(theta^)``), relative to the first frame, for scoring only.
 """
@@ -43,9 +49,9 @@ def _scalar(source, key: str) -> float:
 def load(source) -> Dataset:
     (_, M, T), obs = source.features()
     rotation = require_shape("C_c_v", source.get("C_c_v"), (3, 3))
-    translation = require_shape("rho_v_c_v", np.asarray(source.get("rho_v_c_v")).reshape(-1), (3,))
+    position = require_shape("rho_v_c_v", np.asarray(source.get("rho_v_c_v")).reshape(-1), (3,))
     cam_T_imu = np.eye(4)
-    cam_T_imu[:3, :3], cam_T_imu[:3, 3] = rotation, translation
+    cam_T_imu[:3, :3], cam_T_imu[:3, 3] = rotation, -rotation @ position
     fu, fv, cu, cv = (_scalar(source, key) for key in ("fu", "fv", "cu", "cv"))
     K = np.array([[fu, 0.0, cu], [0.0, fv, cv], [0.0, 0.0, 1.0]])
     camera = camera_from_K("fu/fv/cu/cv", K, _scalar(source, "b"), check_rigid("C_c_v/rho_v_c_v", cam_T_imu))
