@@ -38,15 +38,15 @@ oscillates on drives with few features). The forward speed's bias is not fitted
 upstream tracks show ~1% of it) makes the visual forward motion ``(1 + s) v tau`` and a bias ``b``
 makes the measured one ``(v + b) tau``, the same residual while the speed stays near constant, as it
 does over a drive's windows: the data cannot tell them apart, and a fitted ``b`` then moves dead
-reckoning by the vision's scale error (0036: 0.25 m/s). The other axes have no such double: the
+reckoning by the vision's scale error (0036: 0.10 m/s; 0001: 0.18 m/s). The other axes have no such double: the
 vehicle's lateral and vertical velocities are near zero, so a scale error makes no residual there,
 and rotation is scale-free.
 
 For the same reason the forward process noise is fitted with a depth scale per window as a nuisance
 (``forward_depth_scale``): the scale error ``s`` of a window puts ``s x_k`` into the studentised forward
 between residual of its step ``k``, with ``x_k = v_k sqrt(tau_k / q_px)`` (the whitened forward motion
-the velocities measure). Left in, it is read as forward velocity noise: two thirds of the fitted
-``q_px`` on the upstream drive 0036 and four fifths on 0001 (none on 0095), so that the smoother then
+the velocities measure). Left in, it is read as forward velocity noise: 59% of the fitted ``q_px`` on
+the upstream drive 0036, 77% on 0001 and 12% on 0095, so that the smoother then
 lets the vision's scale pull the forward motion. Each window's ``s`` is the L1 fit of ``t_k = s x_k``
 (the median of ``t_k / x_k`` weighted by ``|x_k|``: the tracks' outliers do not move it), its
 ``t_k - s x_k`` times ``sqrt(n / (n - 1))`` (the degree of freedom it takes) are what the scale is
