@@ -393,20 +393,28 @@ def select_right_sigma_ratio(datasets: list[Dataset], noise: NoiseModel = NoiseM
                                      candidates)
 
 
-def _select_right_sigma_ratio(windows: list[_Window], noise: NoiseModel, config: CalibrationConfig,
-                              candidates=RIGHT_SIGMA_RATIOS) -> RightSigmaChoice:
-    """`select_right_sigma_ratio` over windows already cut (their warm starts are left alone)."""
+def step_squared_errors(windows: list[_Window], noise: NoiseModel, config: CalibrationConfig,
+                        ratios=RIGHT_SIGMA_RATIOS) -> np.ndarray:
+    """Per right-sigma ratio, the squared difference (m^2) of each counted step's vision-only translation
+    from the velocities' (len(ratios), n), over the same steps for every ratio: windows that fail to
+    solve for one ratio are left out of all (their warm starts are left alone)."""
     per_window = []
     for w in windows:
         steps, measured = _counted_steps(w, noise)
         if not steps.size:
             continue
         try:
-            per_window.append([_vision_steps(w, noise, config, ratio, steps) - measured for ratio in candidates])
+            per_window.append([_vision_steps(w, noise, config, ratio, steps) - measured for ratio in ratios])
         except (RuntimeError, np.linalg.LinAlgError):
             continue
-    squares = np.array([np.concatenate([np.sum(w[i] ** 2, axis=1) for w in per_window] or [np.zeros(0)])
-                        for i in range(len(candidates))])
+    return np.array([np.concatenate([np.sum(w[i] ** 2, axis=1) for w in per_window] or [np.zeros(0)])
+                     for i in range(len(ratios))])
+
+
+def _select_right_sigma_ratio(windows: list[_Window], noise: NoiseModel, config: CalibrationConfig,
+                              candidates=RIGHT_SIGMA_RATIOS) -> RightSigmaChoice:
+    """`select_right_sigma_ratio` over windows already cut (their warm starts are left alone)."""
+    squares = step_squared_errors(windows, noise, config, candidates)
     if squares.shape[1] < MIN_STEPS:
         return RightSigmaChoice(1.0, {}, {}, int(squares.shape[1]))
     mean = squares.mean(axis=1)

@@ -150,11 +150,7 @@ def test_the_upstream_lever_arm_is_the_one_the_vision_agrees_with():
     noise, cfg = NoiseModel(), calibration.CalibrationConfig()
 
     def squared_errors(dataset):
-        out = []
-        for w in calibration._windows(dataset, noise, cfg.window):
-            steps, measured = calibration._counted_steps(w, noise)
-            out.append(np.sum((calibration._vision_steps(w, noise, cfg, 10.0, steps) - measured) ** 2, axis=1))
-        return np.concatenate(out)
+        return calibration.step_squared_errors(calibration._windows(dataset, noise, cfg.window), noise, cfg, (10.0,))[0]
 
     diff = squared_errors(other) - squared_errors(ds)
     assert diff.size > 200
