@@ -73,6 +73,15 @@ def describe(result: Calibration) -> str:
                          f"over {choice.steps} steps: right_sigma_ratio = {choice.ratio:g}")
         else:
             lines.append(f"only {choice.steps} steps with enough landmarks to compare vision with the velocities: right_sigma_ratio = 1")
+    if result.drift is not None:
+        d = result.drift
+        if d.detected:
+            lines.append(f"each image's tracks wander by {d.rate:.3g} +- {d.standard_error:.2g} px^2 per sighting (vL - vR "
+                         f"over ages 1-{d.ages}, {d.rows} sightings): after {result.max_track_sightings} sightings the "
+                         f"drift passes the pixel variance, max_track_sightings = {result.max_track_sightings}")
+        else:
+            lines.append(f"no drift of the tracks detected ({d.rate:.2g} +- {d.standard_error:.2g} px^2 per sighting "
+                         f"from vL - vR, {d.rows} sightings): tracks are not cut")
     weak = [c for c in COMPONENTS if not result.identifiable.get(c, False)]
     if weak:
         lines.append(f"not identifiable from this data (kept at the starting value): {', '.join(weak)}")
@@ -97,6 +106,8 @@ def isam2_settings(result: Calibration) -> dict:
     out = dict(KERNEL_SETTINGS[result.robust_kernel]) if result.robust_kernel is not None else {}
     if result.right_sigma is not None:
         out["right_sigma_ratio"] = result.right_sigma_ratio
+    if result.max_track_sightings is not None:
+        out["max_track_sightings"] = result.max_track_sightings
     return out
 
 

@@ -377,7 +377,7 @@ def write_report(out, mc: dict, cfg) -> None:
 
 # The keys `matched` sets whatever the configuration says (so a sweep does not vary them for the check).
 MATCHED_KEYS = ("ekf.mode", "ekf.posterior_gate", "ekf.end_failed_tracks", "ekf.max_landmarks", "isam2.robust_k", "isam2.robust_kernel", "isam2.reprojection_probability", "isam2.reprojection_floor_px", "isam2.right_sigma_ratio",
-                "isam2.relinearize_skip", "isam2.relinearize_threshold", "isam2.online_covariance_every", "isam2.fixed_lag")
+                "isam2.max_track_sightings", "isam2.relinearize_skip", "isam2.relinearize_threshold", "isam2.online_covariance_every", "isam2.fixed_lag")
 
 
 def matched(cfg, num_frames: int):
@@ -391,8 +391,8 @@ def matched(cfg, num_frames: int):
     landmark covariance, iSAM2's the landmark's triangulation covariance and one step of process
     noise, so the EKF rejects more (its counts are in the report). Without any test the EKF diverges on
     drives with landmarks to 60 m (one-frame triangulations far from Gaussian) where the smoother does
-    not, so the check would compare a diverged filter. Neither has a robust kernel nor down-weights the right image of tracked sightings (both weigh what
-    the EKF cannot), and the smoother keeps every frame (full smoothing), relinearises every update and
+    not, so the check would compare a diverged filter. Neither has a robust kernel nor down-weights the right image of tracked sightings nor cuts
+    tracks (all weigh what the EKF cannot), and the smoother keeps every frame (full smoothing), relinearises every update and
     samples ~20 online pose covariances, so that its online estimate is the reference the EKF should match."""
     p = cfg.ekf.chi2_probability
     return dataclasses.replace(
@@ -400,7 +400,7 @@ def matched(cfg, num_frames: int):
         ekf=dataclasses.replace(cfg.ekf, mode="slam", posterior_gate=False, end_failed_tracks=False, max_landmarks=None),
         isam2=dataclasses.replace(cfg.isam2, robust_k=None, robust_kernel="huber", reprojection_probability=p,
                                   reprojection_floor_px=0.0,
-                                  right_sigma_ratio=1.0, relinearize_skip=1, relinearize_threshold=0.01, fixed_lag=0,
+                                  right_sigma_ratio=1.0, max_track_sightings=None, relinearize_skip=1, relinearize_threshold=0.01, fixed_lag=0,
                                   online_covariance_every=max(1, num_frames // 20)),
     )
 

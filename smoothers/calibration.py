@@ -77,7 +77,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from vislam.core.datasets.base import Dataset
+from vislam.core.datasets.base import Dataset, Observations
 from vislam.core.estimation import NoiseModel, motion_increment, repeated_rows
 from vislam.smoothers import factors
 from vislam.smoothers.config import ROBUST_KERNELS
@@ -110,6 +110,7 @@ class CalibrationConfig:
     gate_px: float = 10.0  # the smoother's reprojection floor (ISAM2Config.reprojection_floor_px): the kernel choice's bound
     fit_velocity_bias: bool = True
     fit_right_sigma_ratio: bool = True  # choose right_sigma_ratio first (`select_right_sigma_ratio`)
+    fit_track_cut: bool = True  # measure the tracks' drift and where the smoother cuts them (`track_drift`)
     # The axes [v; w] of the velocity bias the fit estimates (module docstring): not the forward speed's.
     velocity_bias_axes: tuple[bool, ...] = (False, True, True, True, True, True)
     forward_depth_scale: bool = True  # a depth scale per window, a nuisance of the forward process noise's fit
@@ -144,6 +145,12 @@ class Calibration:
     kernel_variance: dict[str, float] = field(default_factory=dict)  # asymptotic V per kernel (module docstring)
     right_sigma: RightSigmaChoice | None = None  # `select_right_sigma_ratio`'s choice (fit_right_sigma_ratio)
     depth_scales: int = 0  # windows whose depth scale was taken out of q_px's residuals (forward_depth_scale), last iteration
+    drift: TrackDrift | None = None  # the tracks' drift (`track_drift`, fit_track_cut)
+
+    @property
+    def max_track_sightings(self) -> int | None:
+        """Where the smoother cuts the tracks (`TrackDrift.cut_after` at the fitted pixel sigma)."""
+        return None if self.drift is None else self.drift.cut_after(self.noise.pixel_sigma)
 
     @property
     def right_sigma_ratio(self) -> float:
@@ -165,6 +172,9 @@ class Calibration:
             "kernel_variance": self.kernel_variance, "robust_kernel": self.robust_kernel, "history": self.history,
             "right_sigma_ratio": self.right_sigma_ratio, "depth_scales": self.depth_scales,
             "right_sigma_mean_square_m2": None if self.right_sigma is None else self.right_sigma.mean_square,
+            "track_drift_px2": None if self.drift is None else self.drift.rate,
+            "track_drift_standard_error_px2": None if self.drift is None else self.drift.standard_error,
+            "max_track_sightings": self.max_track_sightings,
         }
 
 
@@ -425,6 +435,75 @@ def _select_right_sigma_ratio(windows: list[_Window], noise: NoiseModel, config:
                             dict(zip(map(float, candidates), se.tolist())), int(squares.shape[1]))
 
 
+DRIFT_MAX_AGE = 30  # sightings after a track's first over which the drift is fitted
+DRIFT_MIN_ROWS = 100  # sightings an age needs to enter the fit
+DRIFT_SIGNIFICANCE = 3.0  # standard errors above zero the rate must be to count as drift
+
+
+@dataclass(frozen=True)
+class TrackDrift:
+    """How fast a drive's left and right tracks drift apart (`track_drift`)."""
+
+    rate: float  # q, px^2 per sighting, of each image's coordinate
+    standard_error: float
+    ages: int  # the fit used ages 1 .. ages
+    rows: int  # sightings in the fit
+
+    @property
+    def detected(self) -> bool:
+        return self.rate > DRIFT_SIGNIFICANCE * self.standard_error
+
+    def cut_after(self, pixel_sigma: float) -> int | None:
+        """The sightings after which a track's accumulated drift ``q a`` passes the pixel variance, at
+        least 2 (``ISAM2Config.max_track_sightings``); None without drift."""
+        return max(2, round(pixel_sigma**2 / self.rate)) if self.detected else None
+
+
+def track_drift(observations: list[Observations]) -> TrackDrift:
+    """The rate ``q`` at which each image's track of a landmark wanders, from the rectified stereo's
+    epipolar constraint (no pose needed, so nothing here reads ground truth).
+
+    In a rectified pair a point has ``vL = vR``, so ``d = vL - vR`` is the two tracks' vertical error
+    difference. A tracker that follows each point separately in each image (KLT) adds a random
+    increment per frame to each track, so at a track's ``a``-th sighting after its first
+    ``var(d_a - d_0) = c + 2 q a``, with ``c`` the white part (4 sigma^2); a tracker that matches the
+    right image to the left in every frame gives a slope 0. The variance at each age is the
+    MAD-scaled one (a lost track's jump does not inflate it); the line is fitted by weighted least
+    squares with weights ``n_a / V_a^2`` (a variance estimated from ``n`` values has variance
+    ``~ 2 V^2 / n``), over ages with at least ``DRIFT_MIN_ROWS`` sightings, and the rate's standard error is
+    scaled by the fit's residual chi-square per degree of freedom. The vertical drift stands in
+    for the horizontal one (a corner's tracking error is isotropic to first order).
+    """
+    dv, age = [], []
+    for obs in observations:
+        frames, ids = obs.frames_of_rows(), obs.landmark_ids
+        order = np.lexsort((frames, ids))
+        sorted_ids = ids[order]
+        start = np.r_[True, sorted_ids[1:] != sorted_ids[:-1]]
+        index = np.arange(sorted_ids.size)
+        first = np.maximum.accumulate(np.where(start, index, 0))
+        d = obs.pixels[order, 1] - obs.pixels[order, 3]
+        dv.append(d - d[first])
+        age.append(index - first)
+    dv, age = (np.concatenate(x) if x else np.zeros(0) for x in (dv, age))
+    ages, variances, counts = [], [], []
+    for a in range(1, DRIFT_MAX_AGE + 1):
+        x = dv[age == a]
+        if x.size < DRIFT_MIN_ROWS:
+            break
+        scale = MAD_TO_SIGMA * np.median(np.abs(x - np.median(x)))
+        ages.append(a), variances.append(scale**2), counts.append(x.size)
+    if len(ages) < 3 or min(variances) <= 0:  # too few ages to fit a line, or identical left and right v
+        return TrackDrift(0.0, math.inf if len(ages) < 3 else 0.0, len(ages), int(sum(counts)))
+    a, v, n = (np.asarray(x, dtype=float) for x in (ages, variances, counts))
+    sw = np.sqrt(n) / v
+    design = np.stack([np.ones_like(a), a], axis=1) * sw[:, None]
+    coef, *_ = np.linalg.lstsq(design, v * sw, rcond=None)
+    chi2_per_dof = float(np.sum((design @ coef - v * sw) ** 2)) / (a.size - 2)
+    cov = np.linalg.inv(design.T @ design) * max(chi2_per_dof, 1e-12)
+    return TrackDrift(float(coef[1] / 2), float(np.sqrt(cov[1, 1]) / 2), int(a[-1]), int(n.sum()))
+
+
 def without_depth_scale(t: np.ndarray, x: np.ndarray, window: np.ndarray) -> tuple[np.ndarray, int]:
     """The studentised forward residuals ``t`` less each window's depth scale (module docstring): per
     window with 3 or more steps, ``(t - s x) sqrt(n / (n - 1))`` with ``s`` the median of ``t / x``
@@ -599,9 +678,10 @@ def calibrate(datasets: list[Dataset], noise: NoiseModel = NoiseModel(), config:
     if n * GAUSSIAN_TAIL >= MIN_EXPECTED_TAIL:
         r = np.linalg.norm(tail.reshape(-1, 3), axis=1)
         variance = {name: asymptotic_variance(*kernel_weights(name, r, config.huber_k), r) for name in ROBUST_KERNELS}
+    drift = track_drift([ds.observations for ds in datasets]) if config.fit_track_cut else None
     return Calibration(fitted, converged, iteration, redundancy, identifiable, history, len(windows), failed,
                        int(sum(w.ids.size for w in windows)), float(np.mean(np.abs(tail) > TAIL)) if n else 0.0, n,
-                       variance, right_sigma, depth_scales)
+                       variance, right_sigma, depth_scales, drift)
 
 
 def kernel_weights(kernel: str, r: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:

@@ -44,6 +44,12 @@ class ISAM2Config:
     # 1 for a right image matched to the left in every frame; `vislam calibrate` fits it from the data
     # for trackers whose right tracks drift (`calibration.select_right_sigma_ratio`).
     right_sigma_ratio: float = 1.0
+    # A landmark's track is cut after this many accepted sightings: the next one starts a new variable,
+    # triangulated there. For trackers whose left and right tracks drift apart as a random walk
+    # (`vislam calibrate` measures the drift and sets the sighting at which it passes the pixel sigma,
+    # `calibration.track_drift`): past it a sighting's offset from the point its first ones fixed is
+    # mostly drift, which the independent-sightings model does not represent. None = tracks as recorded.
+    max_track_sightings: int | None = None
     # Frames kept in the smoother (vislam.smoothers.fixed_lag): the cost per frame stays flat however long
     # the drive. 0 = keep everything (full smoothing, what the consistency check compares against).
     fixed_lag: int = 100
@@ -99,6 +105,9 @@ class ISAM2Config:
         lag = self.fixed_lag
         if not (isinstance(lag, int) and not isinstance(lag, bool) and (lag == 0 or lag >= 2)):
             raise ValueError(f"fixed_lag must be at least 2 frames (or 0: full smoothing), got {lag!r}")
+        cut = self.max_track_sightings
+        if cut is not None and not (isinstance(cut, int) and not isinstance(cut, bool) and cut >= 2):
+            raise ValueError(f"max_track_sightings must be a whole number >= 2 or None, got {cut!r}")
         if not (isinstance(self.right_sigma_ratio, (int, float)) and self.right_sigma_ratio >= 1.0):
             raise ValueError(f"right_sigma_ratio must be a number >= 1, got {self.right_sigma_ratio!r}")
         if self.robust_kernel not in ROBUST_KERNELS:

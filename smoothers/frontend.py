@@ -37,6 +37,7 @@ COUNTERS = (
     "gated_reprojection",  # existing landmark fails the predicted-reprojection chi-square test
     "ignored_dropped_landmark",  # observation of a landmark dropped by a recovery
     "landmarks_reinitialised",  # fixed lag: a landmark seen again after it left the window, as a new variable
+    "tracks_cut",  # ISAM2Config.max_track_sightings: a landmark's track goes on as a new variable
     "duplicate_observations",  # a second observation of one landmark in one frame
     "sightings_before_initialisation",  # NoiseModel.init_max_depth / init_sightings: sightings before a landmark may enter
     "inconsistent_sightings",  # init_sightings: held sightings that do not fit one point (the landmark starts from the last)
@@ -81,6 +82,7 @@ class GraphFrontEnd:
         self._landmark_of: dict[int, int] = {}  # variable -> landmark id, for the new variables
         self._next_variable = VARIABLES_BASE
         self._landmarks: dict[int, int] = {}  # live variable -> frame of its latest accepted sighting
+        self._sightings: dict[int, int] = {}  # variable -> its accepted sightings (ISAM2Config.max_track_sightings)
         self._lm_cov: dict[int, np.ndarray] = {}  # triangulation covariance at first sighting (for the gate)
         self._dropped: set[int] = set()
         self._marginalized: set[int] = set()
@@ -136,11 +138,14 @@ class GraphFrontEnd:
             self.stats["gated_disparity_depth"] += int(np.count_nonzero(~ok))
             repeat = repeated_rows(ids, ok)
             self.stats["duplicate_observations"] += int(np.count_nonzero(repeat))
-            existing_rows, new_rows = [], []
+            existing_rows, new_rows, cut_rows = [], [], []
             variables = self.variables_of(ids)
+            limit = self.config.max_track_sightings
             for row in np.flatnonzero(ok & ~repeat):
                 var = variables[row]
-                if var in self._landmarks:
+                if var in self._landmarks and limit is not None and self._sightings[var] >= limit:
+                    cut_rows.append(row)
+                elif var in self._landmarks:
                     existing_rows.append(row)
                 elif var in self._dropped:
                     self.stats["ignored_dropped_landmark"] += 1
@@ -169,12 +174,21 @@ class GraphFrontEnd:
                 ready = self._initialisation.ready(ids[new], z[new], k)
                 self.stats["sightings_before_initialisation"] += int(np.count_nonzero(~ready))
                 new = new[ready]
+            at = np.zeros((0, 4))
             if new.size:
                 at, inconsistent = self._initialisation.initial_pixels(ids[new], z[new], world_T_imu, self._sighting_pose)
                 self.stats["inconsistent_sightings"] += inconsistent
+            # a cut track starts its new variable at this sighting, as a landmark seen for the first time
+            self.stats["tracks_cut"] += len(cut_rows)
+            new, at = np.r_[new, np.array(cut_rows, dtype=np.int64)], np.r_[at, z[cut_rows]]
+            if new.size:
                 m, cov = self._initial_landmarks(world_T_imu, at)
                 for r, point, P in zip(new, m, cov):
-                    var = self._new_variable(int(ids[r])) if variables[r] in self._marginalized else variables[r]
+                    var = variables[r]
+                    if var in self._marginalized:
+                        self.stats["landmarks_reinitialised"] += 1
+                    if var in self._marginalized or var in self._landmarks:  # (the latter: a cut track)
+                        var = self._new_variable(int(ids[r]))
                     self._lm_cov[var] = P
                     values.insert(L(var), np.asarray(point, dtype=float))
                     new_ids.append(var)
@@ -183,16 +197,18 @@ class GraphFrontEnd:
                     priors = list(zip(new_ids, factors.landmark_priors(k, new_ids, z[new], self.camera, self.noise.pixel_sigma,
                                                                        self.config.landmark_prior_scale)))
 
+        for var, _ in stereo:
+            self._sightings[var] = self._sightings.get(var, 0) + 1
         self._per_frame["stereo_factors"].append(len(stereo))
         self._per_frame["new_landmarks"].append(len(new_ids))
         self._commit(k, motion, stereo, values, new_ids, priors)
 
     def _new_variable(self, landmark_id: int) -> int:
-        """A new variable for a landmark seen again after the fixed lag marginalised its last one."""
+        """A new variable for a landmark seen again after the fixed lag marginalised its last one, or
+        whose track is cut (``ISAM2Config.max_track_sightings``)."""
         var = self._next_variable
         self._next_variable += 1
         self._variable[landmark_id], self._landmark_of[var] = var, landmark_id
-        self.stats["landmarks_reinitialised"] += 1
         return var
 
     def variables_of(self, landmark_ids) -> list[int]:

@@ -420,3 +420,91 @@ def test_the_forward_process_noise_is_fitted_apart_from_the_visions_depth_scale(
     assert abs(ratio - 1) < bound, (ratio, bound)
     ratio, bound = fitted(False)
     assert ratio - 1 > bound, (ratio, bound)
+
+
+def drifting_tracks(ds, step_px, seed):
+    """A tracker that follows each point separately in each image: after a track's first sighting each
+    of its four pixel coordinates wanders by its own random walk of ``step_px`` per sighting."""
+    from dataclasses import replace
+
+    rng = np.random.default_rng(seed)
+    obs = ds.observations
+    order = np.lexsort((obs.frames_of_rows(), obs.landmark_ids))
+    first = np.r_[True, obs.landmark_ids[order][1:] != obs.landmark_ids[order][:-1]]
+    steps = rng.normal(0.0, step_px, (order.size, 4))
+    steps[first] = 0.0
+    walk = np.cumsum(steps, axis=0)
+    walk -= walk[np.maximum.accumulate(np.where(first, np.arange(order.size), 0))]  # 0 at each track's first sighting
+    pixels = obs.pixels.copy()
+    pixels[order] += walk
+    return replace(ds, observations=replace(obs, pixels=pixels))
+
+
+DRIFT_SEEDS = (0, 1, 2)
+
+
+@pytest.mark.parametrize("seed", DRIFT_SEEDS)
+def test_the_tracks_drift_is_measured_from_the_epipolar_constraint(seed):
+    """The default drive (1 px white noise) with each image's tracks wandering by 0.3 px per sighting:
+    the fitted rate is within 4 of its standard errors of 0.09 px^2 (4: a false alarm below 0.02% per
+    check, under 0.1% over the seeds), and the cut falls where ``q a`` passes 1 px^2: after
+    ``1 / 0.09 = 11`` sightings, give or take what 4 standard errors move it. Test of the test: half the drift
+    per sighting's variance (0.045, a tracker twice as steady) lies outside those bounds."""
+    from vislam.smoothers.calibration import track_drift
+
+    drive = synthetic.generate(synthetic.preset("default", seed=seed))
+    q = 0.3**2
+    drift = track_drift([drifting_tracks(drive, 0.3, seed).observations])
+    assert drift.detected and abs(drift.rate - q) <= 4 * drift.standard_error, drift
+    assert abs(drift.rate - q / 2) > 4 * drift.standard_error, drift
+    low, high = (round(1.0 / (q + s * 4 * drift.standard_error)) for s in (1, -1))
+    assert low <= drift.cut_after(1.0) <= high, (drift, low, high)
+
+
+@pytest.mark.parametrize("seed", DRIFT_SEEDS)
+def test_tracks_matched_in_every_frame_show_no_drift(seed):
+    """The generator measures every sighting afresh (iid noise): no drift is detected and nothing is cut;
+    nor on KITTI's tracks, whose left and right rows are the same (vL = vR)."""
+    from vislam.core.datasets import kitti_vo
+    from vislam.smoothers.calibration import track_drift
+
+    drift = track_drift([synthetic.generate(synthetic.preset("default", seed=seed)).observations])
+    assert not drift.detected and drift.cut_after(1.0) is None, drift
+    if seed == 0:
+        kitti = track_drift([kitti_vo.load().observations])
+        assert not kitti.detected and kitti.cut_after(1.0) is None, kitti
+
+
+def test_the_smoother_cuts_each_track_after_its_sightings():
+    """With ``max_track_sightings = 5`` on the small drive: every landmark variable has at most 5 stereo
+    factors, each cut starts one new variable whose first factor has the plain model (a first sighting),
+    and the estimate has one point per landmark id. Without the setting nothing is cut."""
+    from vislam.core.datasets import synthetic as gen
+    from vislam.core.estimation import frames
+    from vislam.smoothers.config import ISAM2Config
+    from vislam.smoothers.isam2 import ISAM2Smoother
+
+    drive = gen.generate(gen.preset("small"))
+    runs = {}
+    for cut in (None, 5):
+        smoother = ISAM2Smoother(drive.camera, drive.initial_world_T_imu, NoiseModel(),
+                                 ISAM2Config(right_sigma_ratio=4.0, fixed_lag=0, max_track_sightings=cut))
+        for frame in frames(drive):
+            smoother.process(frame)
+        runs[cut] = smoother, smoother.result()
+    def sightings(smoother):  # landmark variable -> sigma of uR / pixel sigma of each of its stereo factors
+        out = {}
+        for f in smoother._ledger.factors():
+            if isinstance(f, gtsam.GenericStereoFactor3D):
+                out.setdefault(gtsam.Symbol(f.keys()[1]).index(), []).append(f.noiseModel().noise().sigmas()[1] / NoiseModel().pixel_sigma)
+        return out
+
+    whole, (smoother, estimate) = sightings(runs[None][0]), runs[5]
+    per_variable = sightings(smoother)
+    assert max(map(len, whole.values())) > 5 and runs[None][0].stats["tracks_cut"] == 0
+    assert max(map(len, per_variable.values())) == 5
+    assert all(np.isclose(v[0], 1.0) and np.allclose(v[1:], 4.0) for v in per_variable.values())
+    landmarks = {smoother._landmark_of.get(var, var) for var in per_variable}
+    assert len(per_variable) == smoother.stats["landmarks_added"]
+    assert smoother.stats["tracks_cut"] == len(per_variable) - len(landmarks) > 0
+    assert np.array_equal(estimate.landmark_ids, runs[None][1].landmark_ids)

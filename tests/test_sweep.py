@@ -134,7 +134,7 @@ def test_the_checks_matched_configuration_sets_the_keys_it_claims():
     base = config.resolve()
     changed = {"ekf.mode": "mapping", "ekf.posterior_gate": True, "ekf.end_failed_tracks": False, "ekf.max_landmarks": 7, "isam2.robust_k": 9.0, "isam2.robust_kernel": "geman-mcclure",
                "isam2.reprojection_probability": 0.5,
-               "isam2.reprojection_floor_px": 3.0, "isam2.right_sigma_ratio": 30.0, "isam2.relinearize_skip": 7, "isam2.relinearize_threshold": 0.7,
+               "isam2.reprojection_floor_px": 3.0, "isam2.right_sigma_ratio": 30.0, "isam2.max_track_sightings": 12, "isam2.relinearize_skip": 7, "isam2.relinearize_threshold": 0.7,
                "isam2.online_covariance_every": 3, "isam2.fixed_lag": 30}
     assert set(changed) == set(consistency.MATCHED_KEYS)
     for key, value in changed.items():
