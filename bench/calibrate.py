@@ -97,16 +97,17 @@ def toml_text(result: Calibration, names: list[str]) -> str:
         lines.append(f"velocity_bias = {toml_value(tuple(float(v) for v in n.velocity_bias))}")
     isam2 = isam2_settings(result)
     if isam2:
-        lines += ["", "[isam2]"] + [f"{key} = {toml_value(value)}" for key, value in isam2.items()]
+        lines += ["", "[isam2]"] + [f"{key} = {'false' if value is None else toml_value(value)}" for key, value in isam2.items()]
     return "\n".join(lines) + "\n"
 
 
 def isam2_settings(result: Calibration) -> dict:
-    """The [isam2] settings the fit chose: the kernel's (`KERNEL_SETTINGS`) and the right image's sigma ratio."""
+    """The [isam2] settings the fit chose: the kernel's (`KERNEL_SETTINGS`), the right image's sigma ratio
+    and where tracks are cut."""
     out = dict(KERNEL_SETTINGS[result.robust_kernel]) if result.robust_kernel is not None else {}
     if result.right_sigma is not None:
         out["right_sigma_ratio"] = result.right_sigma_ratio
-    if result.max_track_sightings is not None:
+    if result.drift is not None:  # (None, no cut, is written false)
         out["max_track_sightings"] = result.max_track_sightings
     return out
 

@@ -56,9 +56,9 @@ class BatchSmoother(GraphFrontEnd):
         covs = {}
         if marginal_ids is not None and len(marginal_ids):
             marginals = gtsam.Marginals(self.graph, sol)
-            for lid in marginal_ids:
-                if int(lid) in self._landmarks:
-                    covs[int(lid)] = marginals.marginalCovariance(L(int(lid)))
+            for lid in self.variables_of(marginal_ids):
+                if lid in self._landmarks:
+                    covs[lid] = marginals.marginalCovariance(L(lid))
         out = self._estimate(world_T_imu, world_T_imu.copy(), lm, covs)
         out.stats["backend"] = "batch"
         out.stats["final_error"] = float(self.graph.error(sol))

@@ -76,6 +76,7 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
+import scipy.stats
 
 from vislam.core.datasets.base import Dataset, Observations
 from vislam.core.estimation import NoiseModel, motion_increment, repeated_rows
@@ -436,22 +437,26 @@ def _select_right_sigma_ratio(windows: list[_Window], noise: NoiseModel, config:
 
 
 DRIFT_MAX_AGE = 30  # sightings after a track's first over which the drift is fitted
-DRIFT_MIN_ROWS = 100  # sightings an age needs to enter the fit
-DRIFT_SIGNIFICANCE = 3.0  # standard errors above zero the rate must be to count as drift
+DRIFT_MIN_ROWS = 100  # sightings an age needs to enter the fit (the fit ends at the first age with fewer)
+DRIFT_MIN_AGES = 5  # ages the line needs
+DRIFT_GROUPS = 10  # groups of tracks the jackknife leaves out in turn
+DRIFT_FALSE_ALARM = 0.001  # one-sided probability that a tracker without drift is found drifting
 
 
 @dataclass(frozen=True)
 class TrackDrift:
-    """How fast a drive's left and right tracks drift apart (`track_drift`)."""
+    """How fast a drive's tracks wander (`track_drift`)."""
 
     rate: float  # q, px^2 per sighting, of each image's coordinate
-    standard_error: float
+    standard_error: float  # the jackknife's, over DRIFT_GROUPS groups of tracks
     ages: int  # the fit used ages 1 .. ages
     rows: int  # sightings in the fit
 
     @property
     def detected(self) -> bool:
-        return self.rate > DRIFT_SIGNIFICANCE * self.standard_error
+        """The rate above 0 by the one-sided ``DRIFT_FALSE_ALARM`` quantile of Student's t with
+        ``DRIFT_GROUPS - 1`` degrees of freedom (the jackknife's) of its standard error."""
+        return self.rate > scipy.stats.t.ppf(1 - DRIFT_FALSE_ALARM, DRIFT_GROUPS - 1) * self.standard_error
 
     def cut_after(self, pixel_sigma: float) -> int | None:
         """The sightings after which a track's accumulated drift ``q a`` passes the pixel variance, at
@@ -459,49 +464,73 @@ class TrackDrift:
         return max(2, round(pixel_sigma**2 / self.rate)) if self.detected else None
 
 
-def track_drift(observations: list[Observations]) -> TrackDrift:
-    """The rate ``q`` at which each image's track of a landmark wanders, from the rectified stereo's
-    epipolar constraint (no pose needed, so nothing here reads ground truth).
-
-    In a rectified pair a point has ``vL = vR``, so ``d = vL - vR`` is the two tracks' vertical error
-    difference. A tracker that follows each point separately in each image (KLT) adds a random
-    increment per frame to each track, so at a track's ``a``-th sighting after its first
-    ``var(d_a - d_0) = c + 2 q a``, with ``c`` the white part (4 sigma^2); a tracker that matches the
-    right image to the left in every frame gives a slope 0. The variance at each age is the
-    MAD-scaled one (a lost track's jump does not inflate it); the line is fitted by weighted least
-    squares with weights ``n_a / V_a^2`` (a variance estimated from ``n`` values has variance
-    ``~ 2 V^2 / n``), over ages with at least ``DRIFT_MIN_ROWS`` sightings, and the rate's standard error is
-    scaled by the fit's residual chi-square per degree of freedom. The vertical drift stands in
-    for the horizontal one (a corner's tracking error is isotropic to first order).
-    """
-    dv, age = [], []
-    for obs in observations:
-        frames, ids = obs.frames_of_rows(), obs.landmark_ids
-        order = np.lexsort((frames, ids))
-        sorted_ids = ids[order]
-        start = np.r_[True, sorted_ids[1:] != sorted_ids[:-1]]
-        index = np.arange(sorted_ids.size)
-        first = np.maximum.accumulate(np.where(start, index, 0))
-        d = obs.pixels[order, 1] - obs.pixels[order, 3]
-        dv.append(d - d[first])
-        age.append(index - first)
-    dv, age = (np.concatenate(x) if x else np.zeros(0) for x in (dv, age))
+def _drift_line(age: np.ndarray, dv: np.ndarray) -> tuple[float, int, int]:
+    """The rate ``q`` of ``var(d_a - d_0) = c + 2 q a`` (`track_drift`), the last age used and its rows;
+    NaN with fewer than ``DRIFT_MIN_AGES`` ages."""
     ages, variances, counts = [], [], []
     for a in range(1, DRIFT_MAX_AGE + 1):
         x = dv[age == a]
         if x.size < DRIFT_MIN_ROWS:
             break
-        scale = MAD_TO_SIGMA * np.median(np.abs(x - np.median(x)))
-        ages.append(a), variances.append(scale**2), counts.append(x.size)
-    if len(ages) < 3 or min(variances) <= 0:  # too few ages to fit a line, or identical left and right v
-        return TrackDrift(0.0, math.inf if len(ages) < 3 else 0.0, len(ages), int(sum(counts)))
+        ages.append(a), variances.append((MAD_TO_SIGMA * np.median(np.abs(x - np.median(x)))) ** 2), counts.append(x.size)
+    if len(ages) < DRIFT_MIN_AGES:
+        return math.nan, len(ages), int(sum(counts))
     a, v, n = (np.asarray(x, dtype=float) for x in (ages, variances, counts))
-    sw = np.sqrt(n) / v
-    design = np.stack([np.ones_like(a), a], axis=1) * sw[:, None]
-    coef, *_ = np.linalg.lstsq(design, v * sw, rcond=None)
-    chi2_per_dof = float(np.sum((design @ coef - v * sw) ** 2)) / (a.size - 2)
-    cov = np.linalg.inv(design.T @ design) * max(chi2_per_dof, 1e-12)
-    return TrackDrift(float(coef[1] / 2), float(np.sqrt(cov[1, 1]) / 2), int(a[-1]), int(n.sum()))
+    design = np.stack([np.ones_like(a), a], axis=1)
+    line = v
+    for _ in range(2):  # weights n / V^2 from the line, not the noisy V themselves
+        sw = np.sqrt(n) / np.maximum(line, 1e-12)
+        coef = np.linalg.lstsq(design * sw[:, None], v * sw, rcond=None)[0]
+        line = design @ coef
+    return float(coef[1] / 2), int(a[-1]), int(n.sum())
+
+
+def track_drift(datasets: list[Dataset], noise: NoiseModel = NoiseModel()) -> TrackDrift:
+    """The rate ``q`` at which each image's track of a landmark wanders, from the rectified stereo's
+    epipolar constraint (no pose needed, so nothing here reads ground truth).
+
+    In a rectified pair a point has ``vL = vR``, so ``d = vL - vR`` is the two tracks' vertical error
+    difference. A tracker that follows each point separately in each image (KLT) adds a random
+    increment per frame to each track, so at a track's ``a``-th usable sighting after its first
+    (valid for the gates of ``noise``, one per frame) ``var(d_a - d_0) = c + 2 q a``, with ``c`` the
+    white part; a tracker that matches the right image to the left in every frame gives a slope 0.
+    The variance at each age is the MAD-scaled one (a lost track's jump does not inflate it); the line
+    is fitted by weighted least squares with weights ``n_a / V_a^2`` at the line's ``V_a`` (a variance
+    estimated from ``n`` values varies as ``V^2 / n``), over ages 1 .. with at least ``DRIFT_MIN_ROWS``
+    sightings each. The ages share their tracks, so the rate's standard error is the jackknife's
+    (Efron & Tibshirani, *An Introduction to the Bootstrap*, 1993, 11.2) over ``DRIFT_GROUPS`` groups
+    of tracks left out in turn. The vertical drift stands in for the horizontal one (a corner's
+    tracking error is isotropic to first order).
+    """
+    dv, age, group, tracks = [], [], [], 0
+    for ds in datasets:
+        obs = ds.observations
+        frames, ids = obs.frames_of_rows(), obs.landmark_ids
+        usable = ds.camera.valid(obs.pixels, noise.min_disparity, noise.max_depth) if obs.count else np.zeros(0, bool)
+        for k in range(ds.num_frames):
+            a, b = obs.frame_ptr[k], obs.frame_ptr[k + 1]
+            usable[a:b] &= ~repeated_rows(ids[a:b], usable[a:b])
+        rows = np.flatnonzero(usable)
+        order = rows[np.lexsort((frames[rows], ids[rows]))]
+        sorted_ids = ids[order]
+        start = np.r_[True, sorted_ids[1:] != sorted_ids[:-1]] if order.size else np.zeros(0, bool)
+        index = np.arange(order.size)
+        first = np.maximum.accumulate(np.where(start, index, 0)) if order.size else index
+        d = obs.pixels[order, 1] - obs.pixels[order, 3]
+        dv.append(d - d[first])
+        age.append(index - first)
+        group.append((tracks + np.cumsum(start) - 1) % DRIFT_GROUPS)
+        tracks += int(start.sum())
+    dv, age, group = (np.concatenate(x) if x else np.zeros(0) for x in (dv, age, group))
+    rate, ages, rows = _drift_line(age, dv)
+    if not math.isfinite(rate):  # too few ages to fit a line
+        return TrackDrift(0.0, math.inf, ages, rows)
+    leave_out = np.array([_drift_line(age[group != g], dv[group != g])[0] for g in range(DRIFT_GROUPS)])
+    if not np.all(np.isfinite(leave_out)):
+        return TrackDrift(rate, math.inf, ages, rows)
+    G = DRIFT_GROUPS
+    se = math.sqrt((G - 1) / G * float(np.sum((leave_out - leave_out.mean()) ** 2)))
+    return TrackDrift(rate, se, ages, rows)
 
 
 def without_depth_scale(t: np.ndarray, x: np.ndarray, window: np.ndarray) -> tuple[np.ndarray, int]:
@@ -678,7 +707,7 @@ def calibrate(datasets: list[Dataset], noise: NoiseModel = NoiseModel(), config:
     if n * GAUSSIAN_TAIL >= MIN_EXPECTED_TAIL:
         r = np.linalg.norm(tail.reshape(-1, 3), axis=1)
         variance = {name: asymptotic_variance(*kernel_weights(name, r, config.huber_k), r) for name in ROBUST_KERNELS}
-    drift = track_drift([ds.observations for ds in datasets]) if config.fit_track_cut else None
+    drift = track_drift(datasets, fitted) if config.fit_track_cut else None
     return Calibration(fitted, converged, iteration, redundancy, identifiable, history, len(windows), failed,
                        int(sum(w.ids.size for w in windows)), float(np.mean(np.abs(tail) > TAIL)) if n else 0.0, n,
                        variance, right_sigma, depth_scales, drift)

@@ -11,6 +11,8 @@ landmark already in the graph, a predicted-reprojection check at the predicted p
 ``ISAM2Config.reprojection_probability``). A new landmark is triangulated from the predicted pose of
 its first accepted sighting (with ``NoiseModel.init_max_depth`` or ``init_sightings``, the EKF's rule of
 :class:`vislam.core.estimation.DelayedInitialisation` picks that sighting and the point it starts at).
+With ``ISAM2Config.max_track_sightings``, an accepted sighting of a landmark variable that already has
+that many starts a new variable there (a new piece of the track, triangulated from that sighting).
 """
 
 from __future__ import annotations
@@ -83,6 +85,7 @@ class GraphFrontEnd:
         self._next_variable = VARIABLES_BASE
         self._landmarks: dict[int, int] = {}  # live variable -> frame of its latest accepted sighting
         self._sightings: dict[int, int] = {}  # variable -> its accepted sightings (ISAM2Config.max_track_sightings)
+        self._piece_before: dict[int, int] = {}  # a cut track's piece -> the variable it continues
         self._lm_cov: dict[int, np.ndarray] = {}  # triangulation covariance at first sighting (for the gate)
         self._dropped: set[int] = set()
         self._marginalized: set[int] = set()
@@ -140,12 +143,9 @@ class GraphFrontEnd:
             self.stats["duplicate_observations"] += int(np.count_nonzero(repeat))
             existing_rows, new_rows, cut_rows = [], [], []
             variables = self.variables_of(ids)
-            limit = self.config.max_track_sightings
             for row in np.flatnonzero(ok & ~repeat):
                 var = variables[row]
-                if var in self._landmarks and limit is not None and self._sightings[var] >= limit:
-                    cut_rows.append(row)
-                elif var in self._landmarks:
+                if var in self._landmarks:
                     existing_rows.append(row)
                 elif var in self._dropped:
                     self.stats["ignored_dropped_landmark"] += 1
@@ -167,8 +167,11 @@ class GraphFrontEnd:
                     far = in_front & ~(d2 <= self._reprojection_gate) & ~(px <= self.config.reprojection_floor_px)
                     self.stats["gated_reprojection"] += int(np.count_nonzero(far))
                     accept &= ~far
-                accepted = [variables[r] for r in rows[accept]]
-                stereo += zip(accepted, self.stereo.of_sightings([k] * len(accepted), accepted, z[rows[accept]], tracked=True))
+                limit = self.config.max_track_sightings
+                full = np.array([limit is not None and self._sightings[variables[r]] >= limit for r in rows], dtype=bool)
+                cut_rows = rows[accept & full].tolist()  # accepted sightings that start a new piece of their track
+                accepted = [variables[r] for r in rows[accept & ~full]]
+                stereo += zip(accepted, self.stereo.of_sightings([k] * len(accepted), accepted, z[rows[accept & ~full]], tracked=True))
             new = np.array(new_rows, dtype=np.int64)
             if new.size:
                 ready = self._initialisation.ready(ids[new], z[new], k)
@@ -178,7 +181,8 @@ class GraphFrontEnd:
             if new.size:
                 at, inconsistent = self._initialisation.initial_pixels(ids[new], z[new], world_T_imu, self._sighting_pose)
                 self.stats["inconsistent_sightings"] += inconsistent
-            # a cut track starts its new variable at this sighting, as a landmark seen for the first time
+            # a cut track's new piece starts at this sighting alone (whatever init_sightings says: the
+            # track is established), triangulated and weighed as a first sighting
             self.stats["tracks_cut"] += len(cut_rows)
             new, at = np.r_[new, np.array(cut_rows, dtype=np.int64)], np.r_[at, z[cut_rows]]
             if new.size:
@@ -187,8 +191,11 @@ class GraphFrontEnd:
                     var = variables[r]
                     if var in self._marginalized:
                         self.stats["landmarks_reinitialised"] += 1
-                    if var in self._marginalized or var in self._landmarks:  # (the latter: a cut track)
+                    if var in self._marginalized:
                         var = self._new_variable(int(ids[r]))
+                    elif var in self._landmarks:  # a cut track: its last piece stays live, not seen again
+                        piece = self._new_variable(int(ids[r]))
+                        self._piece_before[piece], var = var, piece
                     self._lm_cov[var] = P
                     values.insert(L(var), np.asarray(point, dtype=float))
                     new_ids.append(var)
@@ -210,6 +217,17 @@ class GraphFrontEnd:
         self._next_variable += 1
         self._variable[landmark_id], self._landmark_of[var] = var, landmark_id
         return var
+
+    def _dropped_variable(self, var: int) -> None:
+        """``var`` was dropped: a cut track's piece hands its landmark back to the piece before it (whose
+        next sighting then starts a new one), so that one failed frame does not end the track."""
+        before = self._piece_before.get(var)
+        landmark_id = self._landmark_of.get(var)
+        if before is not None and self._variable.get(landmark_id) == var:
+            if before == landmark_id:
+                del self._variable[landmark_id]
+            else:
+                self._variable[landmark_id] = before
 
     def variables_of(self, landmark_ids) -> list[int]:
         """The current variable of each landmark id."""

@@ -203,6 +203,7 @@ class ISAM2Smoother(GraphFrontEnd):
         self.stats["dropped_factors"] += self._ledger.remove_landmark(lid)
         self._landmarks.pop(lid, None)  # (its cached value stays: a marginal factor may still hold it)
         self._dropped.add(lid)
+        self._dropped_variable(lid)
         self.stats["dropped_landmarks"] += 1
 
     def _drop_degenerate_landmarks(self) -> None:

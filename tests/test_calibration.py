@@ -6,6 +6,7 @@ import dataclasses
 import gtsam
 import numpy as np
 import pytest
+import scipy.stats
 from vislam.bench.cli import main
 from vislam.core.datasets import synthetic
 from vislam.core.estimation import NoiseModel
@@ -446,32 +447,36 @@ DRIFT_SEEDS = (0, 1, 2)
 @pytest.mark.parametrize("seed", DRIFT_SEEDS)
 def test_the_tracks_drift_is_measured_from_the_epipolar_constraint(seed):
     """The default drive (1 px white noise) with each image's tracks wandering by 0.3 px per sighting:
-    the fitted rate is within 4 of its standard errors of 0.09 px^2 (4: a false alarm below 0.02% per
-    check, under 0.1% over the seeds), and the cut falls where ``q a`` passes 1 px^2: after
-    ``1 / 0.09 = 11`` sightings, give or take what 4 standard errors move it. Test of the test: half the drift
-    per sighting's variance (0.045, a tracker twice as steady) lies outside those bounds."""
-    from vislam.smoothers.calibration import track_drift
+    the fitted rate is within ``t`` of its jackknife standard errors of 0.09 px^2, ``t`` the two-sided
+    0.1% quantile of Student's t with the jackknife's 9 degrees of freedom (4.78; over seeds 100-139
+    the errors in jackknife standard errors spread by 1.34, not 1, so the bound is 3.6 of their spreads:
+    a false alarm below 0.1% over the seeds), and the cut falls where ``q a`` passes 1 px^2, after ``1 / 0.09 = 11``
+    sightings, give or take what those bounds move it. Test of the test: a tracker half as unsteady
+    (0.15 px per sighting, ``q / 4``) lies outside them."""
+    from vislam.smoothers.calibration import DRIFT_GROUPS, track_drift
 
+    t = scipy.stats.t.ppf(1 - 0.001 / 2, DRIFT_GROUPS - 1)
     drive = synthetic.generate(synthetic.preset("default", seed=seed))
     q = 0.3**2
-    drift = track_drift([drifting_tracks(drive, 0.3, seed).observations])
-    assert drift.detected and abs(drift.rate - q) <= 4 * drift.standard_error, drift
-    assert abs(drift.rate - q / 2) > 4 * drift.standard_error, drift
-    low, high = (round(1.0 / (q + s * 4 * drift.standard_error)) for s in (1, -1))
+    drift = track_drift([drifting_tracks(drive, 0.3, seed)])
+    assert drift.detected and abs(drift.rate - q) <= t * drift.standard_error, drift
+    assert abs(drift.rate - q / 4) > t * drift.standard_error, drift
+    low, high = (round(1.0 / (q + s * t * drift.standard_error)) for s in (1, -1))
     assert low <= drift.cut_after(1.0) <= high, (drift, low, high)
 
 
 @pytest.mark.parametrize("seed", DRIFT_SEEDS)
 def test_tracks_matched_in_every_frame_show_no_drift(seed):
-    """The generator measures every sighting afresh (iid noise): no drift is detected and nothing is cut;
-    nor on KITTI's tracks, whose left and right rows are the same (vL = vR)."""
+    """The generator measures every sighting afresh (iid noise): no drift is detected and nothing is cut
+    (a false alarm has probability 0.1% per drive, `DRIFT_FALSE_ALARM`); nor on KITTI's tracks, whose
+    left and right rows are the same (vL = vR)."""
     from vislam.core.datasets import kitti_vo
     from vislam.smoothers.calibration import track_drift
 
-    drift = track_drift([synthetic.generate(synthetic.preset("default", seed=seed)).observations])
+    drift = track_drift([synthetic.generate(synthetic.preset("default", seed=seed))])
     assert not drift.detected and drift.cut_after(1.0) is None, drift
     if seed == 0:
-        kitti = track_drift([kitti_vo.load().observations])
+        kitti = track_drift([kitti_vo.load()])
         assert not kitti.detected and kitti.cut_after(1.0) is None, kitti
 
 

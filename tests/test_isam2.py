@@ -553,17 +553,51 @@ UNUSED = ("gated_disparity_depth", "duplicate_observations", "behind_camera", "g
           "sightings_before_initialisation", "ignored_dropped_landmark")
 
 
-@pytest.mark.parametrize("lag", [0, 20])
-def test_every_observation_is_used_or_counted(small_drive, lag):
+@pytest.mark.parametrize("lag, cut", [(0, None), (20, None), (0, 5), (20, 5)])
+def test_every_observation_is_used_or_counted(small_drive, lag, cut):
     """Accounting: each observation is a stereo factor or counted by the gate that refused it. The small
     drive sees 51 landmarks again after gaps of 4-91 frames; with a lag of 20 those beyond the window
-    come back as new variables (``landmarks_reinitialised``), none is ignored."""
+    come back as new variables (``landmarks_reinitialised``), none is ignored. Tracks cut after 5
+    sightings go on as new variables, each a factor of its own."""
     d = small_drive
-    est = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config(fixed_lag=lag)), d).result()
+    config = ISAM2Config(fixed_lag=lag, max_track_sightings=cut)
+    est = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), config), d).result()
     s = est.stats
     assert s["observations"] == d.observations.count == s["factors_added"] + sum(s[name] for name in UNUSED)
     assert s["ignored_dropped_landmark"] == 0
     assert (s["landmarks_reinitialised"] > 0) == (lag > 0)
+    assert (s["tracks_cut"] > 0) == (cut is not None)
+
+
+def test_a_dropped_piece_of_a_cut_track_hands_its_landmark_back(tiny_drive):
+    """A recovery that drops a cut track's newest piece (all its factors are in the failed frame) points
+    the landmark back at the piece before it, so its next sighting starts another piece instead of being
+    ignored for the rest of the drive."""
+    d = tiny_drive
+    sm = ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config(fixed_lag=0, max_track_sightings=3))
+    for frame in frames(d):
+        sm.process(frame)
+        pieces = [var for var in sm._piece_before if var in sm._landmarks]
+        if pieces:
+            break
+    piece = pieces[0]
+    landmark_id, before = sm._landmark_of[piece], sm._piece_before[piece]
+    assert sm.variables_of([landmark_id]) == [piece]
+    sm._drop_landmark(piece)
+    assert sm.variables_of([landmark_id]) == [before] and before in sm._landmarks
+
+
+def test_the_batch_smoother_gives_the_covariance_of_a_cut_landmarks_latest_piece(tiny_drive):
+    """Covariances are asked for by landmark id and kept by variable: with cut tracks, the batch
+    reference gives each asked landmark's (that of its latest piece), as iSAM2 does."""
+    d = tiny_drive
+    cfg = ISAM2Config(fixed_lag=0, max_track_sightings=3)
+    asked = [0, 3, 17]
+    batch = _run(BatchSmoother(d.camera, d.initial_world_T_imu, NoiseModel(), cfg), d)
+    assert any(batch._landmark_of.get(var) in asked for var in batch._piece_before)
+    est = batch.result(marginal_ids=asked)
+    rows = np.isin(est.landmark_ids, asked)
+    assert rows.sum() == 3 and np.all(np.isfinite(est.landmark_cov[rows]))
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
