@@ -78,7 +78,7 @@ import gtsam
 import numpy as np
 import scipy.stats
 
-from vislam.core.datasets.base import Dataset, Observations
+from vislam.core.datasets.base import Dataset
 from vislam.core.estimation import NoiseModel, motion_increment, repeated_rows
 from vislam.smoothers import factors
 from vislam.smoothers.config import ROBUST_KERNELS
