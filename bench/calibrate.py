@@ -97,7 +97,7 @@ def toml_text(result: Calibration, names: list[str]) -> str:
         lines.append(f"velocity_bias = {toml_value(tuple(float(v) for v in n.velocity_bias))}")
     isam2 = isam2_settings(result)
     if isam2:
-        lines += ["", "[isam2]"] + [f"{key} = {'false' if value is None else toml_value(value)}" for key, value in isam2.items()]
+        lines += ["", "[isam2]"] + [f"{key} = {toml_value(value)}" for key, value in isam2.items()]
     return "\n".join(lines) + "\n"
 
 
@@ -107,7 +107,7 @@ def isam2_settings(result: Calibration) -> dict:
     out = dict(KERNEL_SETTINGS[result.robust_kernel]) if result.robust_kernel is not None else {}
     if result.right_sigma is not None:
         out["right_sigma_ratio"] = result.right_sigma_ratio
-    if result.drift is not None:  # (None, no cut, is written false)
+    if result.drift is not None:  # (None: no cut)
         out["max_track_sightings"] = result.max_track_sightings
     return out
 

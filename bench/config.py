@@ -132,6 +132,10 @@ def resolve(path: Path | None = None, preset: str = "default", linearisation: st
 
 
 def toml_value(v) -> str:
+    """``v`` as TOML; None (an optional field off) as ``false``, TOML having no null, which `override`
+    reads back as None."""
+    if v is None:
+        return "false"
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, (int, float)):
@@ -144,14 +148,13 @@ def toml_value(v) -> str:
 
 
 def to_toml(config: RunConfig) -> str:
-    """TOML of the resolved config; a field that is None is written ``false`` (TOML has no null), which
-    `override` reads back as None."""
+    """TOML of the resolved config (a field that is None is written ``false``, `toml_value`)."""
     lines = []
     for section in dataclasses.fields(config):
         lines.append(f"[{section.name}]")
         for f in dataclasses.fields(getattr(config, section.name)):
             value = getattr(getattr(config, section.name), f.name)
-            lines.append(f"{f.name} = {toml_value(False if value is None else value)}")
+            lines.append(f"{f.name} = {toml_value(value)}")
         lines.append("")
     return "\n".join(lines)
 

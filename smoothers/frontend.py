@@ -168,7 +168,8 @@ class GraphFrontEnd:
                     self.stats["gated_reprojection"] += int(np.count_nonzero(far))
                     accept &= ~far
                 limit = self.config.max_track_sightings
-                full = np.array([limit is not None and self._sightings[variables[r]] >= limit for r in rows], dtype=bool)
+                full = (np.zeros(rows.size, dtype=bool) if limit is None
+                        else np.array([self._sightings[variables[r]] >= limit for r in rows], dtype=bool))
                 cut_rows = rows[accept & full].tolist()  # accepted sightings that start a new piece of their track
                 accepted = [variables[r] for r in rows[accept & ~full]]
                 stereo += zip(accepted, self.stereo.of_sightings([k] * len(accepted), accepted, z[rows[accept & ~full]], tracked=True))
@@ -191,7 +192,6 @@ class GraphFrontEnd:
                     var = variables[r]
                     if var in self._marginalized:
                         self.stats["landmarks_reinitialised"] += 1
-                    if var in self._marginalized:
                         var = self._new_variable(int(ids[r]))
                     elif var in self._landmarks:  # a cut track: its last piece stays live, not seen again
                         piece = self._new_variable(int(ids[r]))

@@ -276,26 +276,32 @@ def test_the_fit_judges_kernels_at_the_smoothers_robust_threshold():
     assert bench_calibrate.settings(wider).huber_k == 4.0
 
 
+def drifting_tracks(ds, step_px, seed, columns=(0, 1, 2, 3)):
+    """A tracker that follows each point separately in each image: after a track's first sighting each
+    of its pixel ``columns`` (of ``[uL, vL, uR, vR]``) wanders by its own random walk of ``step_px`` per
+    sighting."""
+    from dataclasses import replace
+
+    rng = np.random.default_rng(seed)
+    obs = ds.observations
+    order = np.lexsort((obs.frames_of_rows(), obs.landmark_ids))
+    first = np.r_[True, obs.landmark_ids[order][1:] != obs.landmark_ids[order][:-1]]
+    steps = rng.normal(0.0, step_px, (order.size, len(columns)))
+    steps[first] = 0.0
+    walk = np.cumsum(steps, axis=0)
+    walk -= walk[np.maximum.accumulate(np.where(first, np.arange(order.size), 0))]  # 0 at each track's first sighting
+    pixels = obs.pixels.copy()
+    pixels[order[:, None], list(columns)] += walk
+    return replace(ds, observations=replace(obs, pixels=pixels))
+
+
 def drifting_right_tracks(ds, step_px, seed):
     """A tracker that follows each point separately in the right image (the upstream KLT): after a
     track's first sighting, where the stereo match is made, its right-image point drifts along the
     epipolar line (uR) by a random walk of ``step_px`` per sighting. (On the upstream drives |vL - vR|
     grows by only ~0.1 px over 20 sightings, so a drift there is along the line, where the rectified
     geometry does not show it.)"""
-    from dataclasses import replace
-
-    rng = np.random.default_rng(seed)
-    obs = ds.observations
-    pixels = obs.pixels.copy()
-    order = np.lexsort((obs.frames_of_rows(), obs.landmark_ids))
-    steps = rng.normal(0.0, step_px, (order.size, 1))
-    first = np.r_[True, obs.landmark_ids[order][1:] != obs.landmark_ids[order][:-1]]
-    steps[first] = 0.0
-    walk = np.cumsum(steps, axis=0)
-    starts = np.maximum.accumulate(np.where(first, np.arange(order.size), 0))
-    walk = walk - walk[starts]  # each track's walk starts at 0 at its first sighting
-    pixels[order, 2] += walk[:, 0]
-    return replace(ds, observations=replace(obs, pixels=pixels))
+    return drifting_tracks(ds, step_px, seed, columns=(2,))
 
 
 @pytest.mark.parametrize("seed", [0] + [pytest.param(seed, marks=pytest.mark.slow) for seed in (1, 2)])
@@ -422,23 +428,6 @@ def test_the_forward_process_noise_is_fitted_apart_from_the_visions_depth_scale(
     ratio, bound = fitted(False)
     assert ratio - 1 > bound, (ratio, bound)
 
-
-def drifting_tracks(ds, step_px, seed):
-    """A tracker that follows each point separately in each image: after a track's first sighting each
-    of its four pixel coordinates wanders by its own random walk of ``step_px`` per sighting."""
-    from dataclasses import replace
-
-    rng = np.random.default_rng(seed)
-    obs = ds.observations
-    order = np.lexsort((obs.frames_of_rows(), obs.landmark_ids))
-    first = np.r_[True, obs.landmark_ids[order][1:] != obs.landmark_ids[order][:-1]]
-    steps = rng.normal(0.0, step_px, (order.size, 4))
-    steps[first] = 0.0
-    walk = np.cumsum(steps, axis=0)
-    walk -= walk[np.maximum.accumulate(np.where(first, np.arange(order.size), 0))]  # 0 at each track's first sighting
-    pixels = obs.pixels.copy()
-    pixels[order] += walk
-    return replace(ds, observations=replace(obs, pixels=pixels))
 
 
 DRIFT_SEEDS = (0, 1, 2)
