@@ -56,7 +56,8 @@ class BatchSmoother(GraphFrontEnd):
         covs = {}
         if marginal_ids is not None and len(marginal_ids):
             marginals = gtsam.Marginals(self.graph, sol)
-            for lid in self.variables_of(marginal_ids):
+            chosen = self.map_variables(lm)
+            for lid in (chosen[int(i)] for i in marginal_ids if int(i) in chosen):
                 if lid in self._landmarks:
                     covs[lid] = marginals.marginalCovariance(L(lid))
         out = self._estimate(world_T_imu, world_T_imu.copy(), lm, covs)

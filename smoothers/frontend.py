@@ -246,18 +246,29 @@ class GraphFrontEnd:
             return np.full(len(lids), np.inf)
 
     # -- outputs ---------------------------------------------------------------------------
+    def map_variables(self, variables) -> dict[int, int]:
+        """Landmark id -> the variable that gives its map point, of ``variables`` (those with an estimate):
+        the one with the most accepted sightings, the latest of those tied. A cut track's newest piece
+        (or a landmark's new variable after the fixed lag) may hold a sighting or two; a full piece
+        is triangulated from many."""
+        best: dict[int, int] = {}
+        for var in sorted(variables):  # variables of one landmark are numbered in the order they were made
+            landmark_id = self._landmark_of.get(var, var)
+            if landmark_id not in best or self._sightings.get(var, 0) >= self._sightings.get(best[landmark_id], 0):
+                best[landmark_id] = var
+        return best
+
     def _estimate(self, smoothed_world_T_imu: np.ndarray, online_world_T_imu: np.ndarray,
                   lm: dict[int, np.ndarray], covs: dict[int, np.ndarray]) -> Estimate:
-        """``lm`` and ``covs`` are by variable; the estimate of a landmark id is its latest variable's."""
-        latest = {}
-        for var in sorted(lm):  # variables of one landmark are numbered in the order they were made
-            latest[self._landmark_of.get(var, var)] = var
-        ids = np.array(sorted(latest), dtype=np.int64)
-        points = np.array([lm[latest[i]] for i in ids]).reshape(-1, 3)
+        """``lm`` and ``covs`` are by variable; a landmark id's point and covariance are those of its
+        `map_variables` variable."""
+        chosen = self.map_variables(lm)
+        ids = np.array(sorted(chosen), dtype=np.int64)
+        points = np.array([lm[chosen[i]] for i in ids]).reshape(-1, 3)
         cov = np.full((ids.size, 3, 3), np.nan)
         for j, i in enumerate(ids):
-            if latest[int(i)] in covs:
-                cov[j] = covs[latest[int(i)]]
+            if chosen[int(i)] in covs:
+                cov[j] = covs[chosen[int(i)]]
         stats = dict(self.stats)
         stats["landmarks"] = int(ids.size)
         per_frame = {name: np.asarray(v) for name, v in self._per_frame.items()}

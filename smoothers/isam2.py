@@ -434,7 +434,8 @@ class ISAM2Smoother(GraphFrontEnd):
         for lid in self._landmarks:
             lm[lid] = est.atPoint3(L(lid))
         covs = {}
-        for lid in self.variables_of(marginal_ids if marginal_ids is not None else []):
+        chosen = self.map_variables(lm)
+        for lid in (chosen[int(i)] for i in (marginal_ids if marginal_ids is not None else []) if int(i) in chosen):
             if lid in self._landmarks:
                 try:
                     covs[lid] = self.isam.marginalCovariance(L(lid))

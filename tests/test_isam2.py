@@ -587,9 +587,28 @@ def test_a_dropped_piece_of_a_cut_track_hands_its_landmark_back(tiny_drive):
     assert sm.variables_of([landmark_id]) == [before] and before in sm._landmarks
 
 
-def test_the_batch_smoother_gives_the_covariance_of_a_cut_landmarks_latest_piece(tiny_drive):
+def test_a_cut_landmarks_map_point_is_its_piece_with_the_most_sightings(tiny_drive):
+    """A cut track's newest piece may hold one sighting; the map point under the landmark's id is that of
+    its piece with the most accepted sightings (the latest of those tied), and there are landmarks where
+    that is not the newest piece."""
+    d = tiny_drive
+    sm = _run(ISAM2Smoother(d.camera, d.initial_world_T_imu, NoiseModel(), ISAM2Config(fixed_lag=0, max_track_sightings=3)), d)
+    est, values = sm.result(), sm.values()
+    pieces: dict[int, list[int]] = {}
+    for var in sorted(sm._landmarks):
+        pieces.setdefault(sm._landmark_of.get(var, var), []).append(var)
+    not_newest = 0
+    for landmark_id, point in zip(est.landmark_ids, est.landmarks):
+        own = pieces[int(landmark_id)]
+        fullest = max(own, key=lambda var: (sm._sightings[var], var))
+        not_newest += fullest != own[-1]
+        np.testing.assert_allclose(point, values.atPoint3(factors.L(fullest)))
+    assert not_newest > 0
+
+
+def test_the_batch_smoother_gives_the_covariance_of_a_cut_landmarks_map_point(tiny_drive):
     """Covariances are asked for by landmark id and kept by variable: with cut tracks, the batch
-    reference gives each asked landmark's (that of its latest piece), as iSAM2 does."""
+    reference gives each asked landmark's (that of the piece its map point is), as iSAM2 does."""
     d = tiny_drive
     cfg = ISAM2Config(fixed_lag=0, max_track_sightings=3)
     asked = [0, 3, 17]
