@@ -48,9 +48,15 @@ PRESETS = {
 }
 
 
-def _optional(cls) -> set[str]:
-    """The fields of the dataclass ``cls`` that may be None."""
-    return {name for name, hint in typing.get_type_hints(cls).items() if type(None) in typing.get_args(hint)}
+def _optional(cls) -> dict[str, type | None]:
+    """The fields of the dataclass ``cls`` that may be None -> the number type they hold otherwise
+    (``int | None`` -> int), or None when that is not a number."""
+    out = {}
+    for name, hint in typing.get_type_hints(cls).items():
+        kinds = [kind for kind in typing.get_args(hint) if kind is not type(None)]
+        if len(kinds) < len(typing.get_args(hint)):
+            out[name] = kinds[0] if len(kinds) == 1 and kinds[0] in (int, float) else None
+    return out
 
 
 def _coerce(name: str, value, current, optional: bool = False):
@@ -96,6 +102,8 @@ def override(obj, values: dict, prefix: str = ""):
             hint = RENAMED.get(name)
             raise ConfigError(f"unknown config key '{name}'" + (f" ({hint})" if hint else ""))
         current = getattr(obj, key)
+        if current is None and optional.get(key) is not None:  # off now: check against the type it takes when on
+            current = optional[key]()
         if dataclasses.is_dataclass(current):
             if not isinstance(value, dict):
                 raise ConfigError(f"config '{name}' must be a table")

@@ -53,6 +53,8 @@ def test_false_turns_an_optional_setting_off_and_a_dump_reads_back_the_same_conf
     dumped = tmp_path / "dumped.toml"
     dumped.write_text(config.to_toml(matched))
     assert config.resolve(dumped) == matched and matched != config.resolve()
+    cfg.write_text("[isam2]\nmax_track_sightings = 11.0\n")  # off by default: read as the whole number it takes
+    assert config.resolve(cfg).isam2.max_track_sightings == 11 and type(config.resolve(cfg).isam2.max_track_sightings) is int
     cfg.write_text("[ekf]\nmode = false\n")  # not optional: still a type error
     code, _, err = run_cli(capsys, "dump-config", "--config", cfg)
     assert code == 2 and "must be a string" in err
@@ -150,6 +152,8 @@ def test_console_entry_point_has_no_traceback(tmp_path):
     ("[noise]\ninit_max_depth = 'far'\n", "init_max_depth"),
     ("[noise]\ninit_sightings = 0\n", "init_sightings must be an integer >= 1"),
     ("[noise]\ninit_sightings = 2.5\n", "whole number"),
+    ("[isam2]\nmax_track_sightings = 2.5\n", "whole number"),
+    ("[isam2]\nmax_track_sightings = 'ten'\n", "must be a number"),
     ("[noise]\ninit_sightings = 2\ninit_max_depth = 20\n", "set one"),
     ("[noise\n", "not valid TOML"),
     ("[noise]\npixel_sigma = 0\n", "pixel_sigma"),
