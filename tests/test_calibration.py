@@ -454,6 +454,25 @@ def test_the_tracks_drift_is_measured_from_the_epipolar_constraint(seed):
     assert low <= drift.cut_after(1.0) <= high, (drift, low, high)
 
 
+def test_the_drifts_standard_error_covers_its_error_over_seeds():
+    """Over seeds 0-19 of the drive above, ``z = (rate - q) / standard_error``: were the jackknife exact, each
+    ``z`` would be Student's t with 9 degrees of freedom, so ``mean(z^2)`` a mean of 20 F(1, 9) draws, and it
+    must lie below that mean's 0.1% upper quantile (by Monte Carlo: 4.17; ``mean(z^2)`` is 1.13). Test of
+    the test: standard errors half as large (an error claimed 2x too small) fail it (4.5)."""
+    from vislam.smoothers.calibration import DRIFT_GROUPS, track_drift
+
+    q, n = 0.3**2, 20
+    z = []
+    for seed in range(n):
+        drift = track_drift([drifting_tracks(synthetic.generate(synthetic.preset("default", seed=seed)), 0.3, seed)])
+        z.append((drift.rate - q) / drift.standard_error)
+    z2 = float(np.mean(np.square(z)))
+    draws = scipy.stats.f.rvs(1, DRIFT_GROUPS - 1, size=(100_000, n), random_state=np.random.default_rng(0))
+    bound = float(np.quantile(draws.mean(axis=1), 0.999))
+    assert z2 <= bound, (z2, bound, z)
+    assert 4.0 * z2 > bound, (z2, bound)
+
+
 @pytest.mark.parametrize("seed", DRIFT_SEEDS)
 def test_tracks_matched_in_every_frame_show_no_drift(seed):
     """The generator measures every sighting afresh (iid noise): no drift is detected and nothing is cut
