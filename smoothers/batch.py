@@ -54,13 +54,12 @@ class BatchSmoother(GraphFrontEnd):
         world_T_imu = np.array([sol.atPose3(X(j)).matrix() for j in range(self._k + 1)])
         lm = {lid: sol.atPoint3(L(lid)) for lid in self._landmarks}
         covs = {}
-        if marginal_ids is not None and len(marginal_ids):
+        chosen = self.map_variables(lm)
+        asked = self.asked_variables(chosen, marginal_ids)
+        if asked:
             marginals = gtsam.Marginals(self.graph, sol)
-            chosen = self.map_variables(lm)
-            for lid in (chosen[int(i)] for i in marginal_ids if int(i) in chosen):
-                if lid in self._landmarks:
-                    covs[lid] = marginals.marginalCovariance(L(lid))
-        out = self._estimate(world_T_imu, world_T_imu.copy(), lm, covs)
+            covs = {lid: marginals.marginalCovariance(L(lid)) for lid in asked}
+        out = self._estimate(world_T_imu, world_T_imu.copy(), lm, covs, chosen)
         out.stats["backend"] = "batch"
         out.stats["final_error"] = float(self.graph.error(sol))
         out.stats["initial_error"] = float(self.graph.error(self.initial))

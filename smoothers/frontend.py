@@ -258,11 +258,16 @@ class GraphFrontEnd:
                 best[landmark_id] = var
         return best
 
+    def asked_variables(self, chosen: dict[int, int], marginal_ids) -> list[int]:
+        """The live variables whose covariances ``marginal_ids`` (landmark ids) ask for: those giving their
+        map points (``chosen``, `map_variables`)."""
+        asked = (chosen.get(int(i)) for i in (marginal_ids if marginal_ids is not None else []))
+        return [var for var in asked if var in self._landmarks]
+
     def _estimate(self, smoothed_world_T_imu: np.ndarray, online_world_T_imu: np.ndarray,
-                  lm: dict[int, np.ndarray], covs: dict[int, np.ndarray]) -> Estimate:
+                  lm: dict[int, np.ndarray], covs: dict[int, np.ndarray], chosen: dict[int, int]) -> Estimate:
         """``lm`` and ``covs`` are by variable; a landmark id's point and covariance are those of its
-        `map_variables` variable."""
-        chosen = self.map_variables(lm)
+        variable in ``chosen`` (`map_variables` of ``lm``)."""
         ids = np.array(sorted(chosen), dtype=np.int64)
         points = np.array([lm[chosen[i]] for i in ids]).reshape(-1, 3)
         cov = np.full((ids.size, 3, 3), np.nan)

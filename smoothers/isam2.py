@@ -435,13 +435,12 @@ class ISAM2Smoother(GraphFrontEnd):
             lm[lid] = est.atPoint3(L(lid))
         covs = {}
         chosen = self.map_variables(lm)
-        for lid in (chosen[int(i)] for i in (marginal_ids if marginal_ids is not None else []) if int(i) in chosen):
-            if lid in self._landmarks:
-                try:
-                    covs[lid] = self.isam.marginalCovariance(L(lid))
-                except RuntimeError:
-                    self.stats["failed_marginal_covariances"] += 1
-        out = self._estimate(smoothed, np.array(self._online), lm, covs)
+        for lid in self.asked_variables(chosen, marginal_ids):
+            try:
+                covs[lid] = self.isam.marginalCovariance(L(lid))
+            except RuntimeError:
+                self.stats["failed_marginal_covariances"] += 1
+        out = self._estimate(smoothed, np.array(self._online), lm, covs, chosen)
         if self._online_cov:
             out.pose_cov = np.full((self._k + 1, 6, 6), np.nan)
             for k, P in self._online_cov.items():

@@ -429,7 +429,6 @@ def test_the_forward_process_noise_is_fitted_apart_from_the_visions_depth_scale(
     assert ratio - 1 > bound, (ratio, bound)
 
 
-
 DRIFT_SEEDS = (0, 1, 2)
 
 
