@@ -4,9 +4,10 @@ Stereo pixels ``y_k_j`` (4, T, M), frames first; image times ``t`` (1, T); the v
 ``v_vk_vk_i``, ``w_vk_vk_i`` (3, N >= T) (x forward, y left, z up) for the whole drive, of which frame k's
 are column k. ``v_vk_vk_i`` is the GPS/INS unit's ``vf vl vu``, which KITTI's devkit gives parallel and
 perpendicular to the earth's surface (a level frame turned with the heading); it is read as a body
-velocity, like every layout's (docs/datasets.md measures the difference); intrinsics ``fu fv cu cv b``; the extrinsic ``C_c_v`` (vehicle to camera
-rotation) and ``rho_v_c_v`` (the camera's position in the vehicle frame, Barfoot's ``rho_v^{cv}``: the
-paper's MSCKF sets ``camera.p_C_I = rho_v_c_v``, "camera position in IMU frame"), so that
+velocity, like every layout's (docs/datasets.md measures the difference); intrinsics ``fu fv cu cv b``;
+the extrinsic ``C_c_v`` (vehicle to camera rotation) and ``rho_v_c_v`` (the camera's position in the
+vehicle frame, Barfoot's ``rho_v^{cv}``: the paper's MSCKF sets ``camera.p_C_I = rho_v_c_v``, "camera
+position in IMU frame"), so that
 ``cam_T_imu = [C_c_v, -C_c_v rho_v_c_v]``. Read as ``[C_c_v, rho_v_c_v]``, as the course files that
 derive from it store their ``cam_T_imu``, it would put KITTI's left camera 0.73 m behind and 1.08 m
 left of the GPS/INS unit instead of 1.08 m ahead, 0.31 m right and 0.73 m above it (KITTI's
